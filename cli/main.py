@@ -1,0 +1,28 @@
+"""``crdagger``: one CLI for the whole CR-DAgger lifecycle.
+
+Command groups are registered here as they land; each lives in its own module.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from crdagger.cli import control
+
+app = typer.Typer(
+    name="crdagger",
+    help="Compliant Residual DAgger: collect delta corrections, train residual policies, "
+    "run the paper's studies.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(control.app, name="control")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

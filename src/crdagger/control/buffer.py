@@ -1,0 +1,92 @@
+"""Time-indexed pose commands: the buffer the controller reads its reference from, and the
+history that answers "what was commanded at ``t - Δt``" for the look-ahead delta (paper eq. 3).
+"""
+
+from __future__ import annotations
+
+import bisect
+
+import numpy as np
+
+from crdagger import geometry
+from crdagger.control.so3 import exp_so3, log_so3
+
+
+class TimedPoseBuffer:
+    """Poses ``T_world_tool`` ``(4, 4)`` at strictly increasing times [s].
+
+    ``at(t)`` interpolates linearly in position and geodesically in rotation, and clamps outside
+    the stored range (a policy that stops sending commands holds its last pose). A bounded
+    ``capacity`` keeps it a ring: the oldest entries are dropped first.
+    """
+
+    def __init__(self, capacity: int = 4096):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self._t: list[float] = []
+        self._T: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.asarray(self._t)
+
+    def clear(self) -> None:
+        """Drop every command (take-over mode clears the buffer at button-down)."""
+        self._t.clear()
+        self._T.clear()
+
+    def append(self, t: float, T: np.ndarray) -> None:
+        T = np.asarray(T, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError("a buffered pose must be a finite (4, 4) transform")
+        if self._t and t <= self._t[-1]:
+            raise ValueError(f"times must increase: {t} after {self._t[-1]}")
+        self._t.append(float(t))
+        self._T.append(T.copy())
+        if len(self._t) > self.capacity:
+            del self._t[0], self._T[0]
+
+    def replace_from(self, times: np.ndarray, poses: np.ndarray) -> None:
+        """Replace everything at or after ``times[0]`` with a new chunk (a base re-plan)."""
+        times = np.asarray(times, dtype=float)
+        poses = np.asarray(poses, dtype=float)
+        if times.ndim != 1 or poses.shape != (len(times), 4, 4):
+            raise ValueError(f"chunk shapes must be (N,) and (N, 4, 4), got {times.shape}, {poses.shape}")
+        k = bisect.bisect_left(self._t, float(times[0]))
+        del self._t[k:], self._T[k:]
+        for t, T in zip(times, poses, strict=True):
+            self.append(float(t), T)
+
+    def at(self, t: float) -> np.ndarray:
+        """Interpolated pose at time ``t`` (a new array)."""
+        if not self._t:
+            raise LookupError("the pose buffer is empty")
+        k = bisect.bisect_right(self._t, t)
+        if k == 0:
+            return self._T[0].copy()
+        if k == len(self._t):
+            return self._T[-1].copy()
+        t0, t1 = self._t[k - 1], self._t[k]
+        s = (t - t0) / (t1 - t0)
+        T0, T1 = self._T[k - 1], self._T[k]
+        out = np.eye(4)
+        out[:3, 3] = (1.0 - s) * T0[:3, 3] + s * T1[:3, 3]
+        out[:3, :3] = T0[:3, :3] @ exp_so3(s * log_so3(T0[:3, :3].T @ T1[:3, :3]))
+        return out
+
+
+def lookahead_delta(
+    commanded: TimedPoseBuffer, t: float, T_measured: np.ndarray, lookahead_s: float
+) -> np.ndarray:
+    """Paper eq. 3 as the authors' code computes it: ``inv(T_cmd[t - Δt]) @ T_meas[t]``.
+
+    ``lookahead_s`` is the estimated command-to-motion latency; 0 gives the naive delta that
+    misreads a lagging robot as a correction (the intention misinterpretation).
+    """
+    if lookahead_s < 0:
+        raise ValueError(f"lookahead_s must be >= 0, got {lookahead_s}")
+    return geometry.relative(commanded.at(t - lookahead_s), T_measured)

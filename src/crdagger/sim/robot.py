@@ -1,0 +1,219 @@
+"""The simulated robot: a position-controlled, non-back-drivable arm seen from its tool.
+
+It implements the same small interface a real robot driver does (``Robot``): take a TCP pose
+command every control period, report the measured TCP pose and twist, and read the wrist F/T
+sensor. Everything between the command and the motion is what makes tracking error real:
+
+    command --(latency: FIFO of N periods)--> first-order lag (time constant tau)
+            --> mocap servo target --(stiff weld)--> flange --> tool
+
+Wrenches are returned as the *external* wrench acting on the tool, gravity compensated, in the
+TCP frame about the TCP (the frame the admittance law uses): ``wrist`` = contact + human,
+``handle`` = human alone (a second sensor in the handle, as on the real interface), so
+``contact = wrist - handle``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from crdagger import geometry
+from crdagger.control.so3 import exp_so3, log_so3
+
+
+class Robot(Protocol):
+    """What the runtime needs from any robot, simulated or real."""
+
+    dt_s: float
+
+    @property
+    def time_s(self) -> float: ...
+    def command(self, T_world_tcp: np.ndarray) -> None: ...
+    def step(self) -> None: ...
+    def tcp_pose(self) -> np.ndarray: ...
+    def tcp_twist(self) -> np.ndarray: ...
+    def wrist_wrench(self) -> np.ndarray: ...
+
+
+@dataclass
+class ServoConfig:
+    """How the simulated arm follows pose commands (a UR under servoL, roughly)."""
+
+    latency_s: float = 0.04
+    """Pure delay between a command and the servo starting to act on it."""
+    lag_s: float = 0.03
+    """First-order tracking lag time constant after the delay (0 = none)."""
+    control_dt_s: float = 0.002
+    """Control period: commands arrive at this rate; physics may substep inside it."""
+
+    def __post_init__(self):
+        if not (0 <= self.latency_s <= 1.0):
+            raise ValueError(f"latency_s must be in [0, 1], got {self.latency_s}")
+        if not (0 <= self.lag_s <= 1.0):
+            raise ValueError(f"lag_s must be in [0, 1], got {self.lag_s}")
+        if not (0 < self.control_dt_s <= 0.02):
+            raise ValueError(f"control_dt_s must be in (0, 0.02], got {self.control_dt_s}")
+
+
+class SimRobot:
+    """MuJoCo implementation of :class:`Robot` on a scene from :mod:`crdagger.sim.scene`."""
+
+    def __init__(self, model, data=None, servo: ServoConfig | None = None):
+        import mujoco
+
+        self._mj = mujoco
+        self.model = model
+        self.data = data if data is not None else mujoco.MjData(model)
+        self.servo = servo or ServoConfig()
+        self.dt_s = self.servo.control_dt_s
+        n_sub = self.dt_s / model.opt.timestep
+        self.substeps = int(round(n_sub))
+        if self.substeps < 1 or abs(n_sub - self.substeps) > 1e-6:
+            raise ValueError(
+                f"control period {self.dt_s} s must be a whole number of physics steps "
+                f"({model.opt.timestep} s)"
+            )
+        m = model
+        name2id = mujoco.mj_name2id
+        ob = mujoco.mjtObj
+        self._mocap = int(m.body_mocapid[name2id(m, ob.mjOBJ_BODY, "servo_target")])
+        self._flange = name2id(m, ob.mjOBJ_BODY, "flange")
+        self._tool = name2id(m, ob.mjOBJ_BODY, "tool")
+        self._handle = name2id(m, ob.mjOBJ_BODY, "handle")
+        self._tcp = name2id(m, ob.mjOBJ_SITE, "tcp")
+        self._wrist_site = name2id(m, ob.mjOBJ_SITE, "wrist_ft")
+        self._handle_site = name2id(m, ob.mjOBJ_SITE, "handle_ft")
+        adr = lambda s: int(m.sensor_adr[name2id(m, ob.mjOBJ_SENSOR, s)])  # noqa: E731
+        self._wf, self._wt = adr("wrist_force"), adr("wrist_torque")
+        self._hf, self._ht = adr("handle_force"), adr("handle_torque")
+        self._g = m.opt.gravity.copy()
+        # Fixed transforms, resolved once: flange->tcp (to turn TCP commands into flange
+        # targets), and the wrench maps from each sensor site to the TCP.
+        mujoco.mj_forward(m, self.data)
+        T_w_flange = self._body_pose(self._flange)
+        T_w_tcp = self._site_pose(self._tcp)
+        self._T_tcp_flange = geometry.relative(T_w_tcp, T_w_flange)
+        self._W_tcp_wrist = self._wrench_map(self._wrist_site, T_w_tcp)
+        self._W_tcp_handle = self._wrench_map(self._handle_site, T_w_tcp)
+        # Mass properties below each sensor, for gravity compensation (a real F/T is biased).
+        self._m_wrist = float(m.body_subtreemass[self._tool])
+        self._m_handle = float(m.body_subtreemass[self._handle])
+        self._queue: deque[np.ndarray] = deque()
+        self._delay_steps = int(round(self.servo.latency_s / self.dt_s))
+        self._servo_T = T_w_tcp.copy()
+        self._last_cmd = T_w_tcp.copy()
+        self._human_world = np.zeros(6)
+        self._vel6 = np.zeros(6)
+
+    # -- frames --------------------------------------------------------------------------
+    def _body_pose(self, bid: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[bid].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[bid]
+        return T
+
+    def _site_pose(self, sid: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[sid]
+        return T
+
+    def _wrench_map(self, site: int, T_w_tcp: np.ndarray) -> np.ndarray:
+        """6x6 ``W`` with ``wrench_tcp = W @ wrench_site`` (both rigid on the tool)."""
+        T_tcp_site = geometry.relative(T_w_tcp, self._site_pose(site))
+        return geometry.adjoint(geometry.invert(T_tcp_site)).T
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    # -- commands ------------------------------------------------------------------------
+    def reset(self, T_world_tcp: np.ndarray) -> None:
+        """Teleport the arm (servo, flange, tool) to a TCP pose at rest and clear the queue."""
+        mj = self._mj
+        T_world_tcp = np.asarray(T_world_tcp, dtype=float)
+        T_flange = T_world_tcp @ self._T_tcp_flange
+        pose7 = geometry.matrix_to_pose7(T_flange)
+        jnt = self.model.body_jntadr[self._flange]
+        qadr, vadr = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
+        self.data.qpos[qadr : qadr + 7] = pose7
+        self.data.qvel[vadr : vadr + 6] = 0.0
+        self.data.mocap_pos[self._mocap] = pose7[:3]
+        self.data.mocap_quat[self._mocap] = pose7[3:]
+        self._queue.clear()
+        self._servo_T = T_world_tcp.copy()
+        self._last_cmd = T_world_tcp.copy()
+        self._human_world[:] = 0.0
+        self.data.xfrc_applied[self._handle] = 0.0
+        mj.mj_forward(self.model, self.data)
+
+    def command(self, T_world_tcp: np.ndarray) -> None:
+        """Send the TCP pose command for the coming control period (copied)."""
+        self._last_cmd = np.array(T_world_tcp, dtype=float)
+
+    def apply_human_wrench(self, wrench_world: np.ndarray) -> None:
+        """The human's push on the handle: ``(6,)`` [N, N·m] in world axes, about the handle
+        origin. It stays applied until changed."""
+        self._human_world[:] = wrench_world
+        self.data.xfrc_applied[self._handle] = wrench_world
+
+    def step(self) -> None:
+        """One control period: latency FIFO, first-order lag, then physics substeps."""
+        self._queue.append(self._last_cmd)
+        if len(self._queue) > self._delay_steps:
+            target = self._queue.popleft()
+            lag = self.servo.lag_s
+            a = 1.0 if lag <= 0 else self.dt_s / (lag + self.dt_s)
+            S = self._servo_T
+            S[:3, 3] += a * (target[:3, 3] - S[:3, 3])
+            S[:3, :3] = S[:3, :3] @ exp_so3(a * log_so3(S[:3, :3].T @ target[:3, :3]))
+            T_flange = S @ self._T_tcp_flange
+            self.data.mocap_pos[self._mocap] = T_flange[:3, 3]
+            self._mj.mju_mat2Quat(self.data.mocap_quat[self._mocap], T_flange[:3, :3].ravel())
+        for _ in range(self.substeps):
+            self._mj.mj_step(self.model, self.data)
+        # Sensors are evaluated before integration inside mj_step; refresh them for the
+        # state we report (one extra forward pass is the price of consistent readings).
+        self._mj.mj_forward(self.model, self.data)
+
+    # -- feedback ------------------------------------------------------------------------
+    def tcp_pose(self) -> np.ndarray:
+        """Measured TCP pose ``T_world_tcp`` ``(4, 4)``."""
+        return self._site_pose(self._tcp)
+
+    def servo_pose(self) -> np.ndarray:
+        """Where the servo is currently driving the TCP (after latency and lag)."""
+        return self._servo_T.copy()
+
+    def tcp_twist(self) -> np.ndarray:
+        """Measured TCP twist ``(6,)`` [m/s, rad/s] in the TCP frame."""
+        self._mj.mj_objectVelocity(
+            self.model, self.data, self._mj.mjtObj.mjOBJ_SITE, self._tcp, self._vel6, 1
+        )
+        return np.concatenate((self._vel6[3:], self._vel6[:3]))
+
+    def _external(self, f_adr: int, t_adr: int, site: int, mass: float, W: np.ndarray) -> np.ndarray:
+        d = self.data
+        R = d.site_xmat[site].reshape(3, 3)
+        g_site = R.T @ self._g
+        # The sensor reads what the parent exerts on the subtree: -(m g) - F_ext at rest.
+        com_site = R.T @ (d.subtree_com[self._tool if site == self._wrist_site else self._handle] - d.site_xpos[site])
+        f = -d.sensordata[f_adr : f_adr + 3] - mass * g_site
+        t = -d.sensordata[t_adr : t_adr + 3] - np.cross(com_site, mass * g_site)
+        return W @ np.concatenate((f, t))
+
+    def wrist_wrench(self) -> np.ndarray:
+        """External wrench on the tool (contact + human) ``(6,)``, TCP frame, about the TCP."""
+        return self._external(self._wf, self._wt, self._wrist_site, self._m_wrist, self._W_tcp_wrist)
+
+    def handle_wrench(self) -> np.ndarray:
+        """The human's wrench alone ``(6,)``, TCP frame, about the TCP (the handle sensor)."""
+        return self._external(self._hf, self._ht, self._handle_site, self._m_handle, self._W_tcp_handle)
+
+    def contact_wrench(self) -> np.ndarray:
+        """Contact wrench = wrist - handle ``(6,)``, TCP frame: the residual's force input."""
+        return self.wrist_wrench() - self.handle_wrench()
