@@ -5,7 +5,8 @@ command every control period, report the measured TCP pose and twist, and read t
 sensor. Everything between the command and the motion is what makes tracking error real:
 
     command --(latency: FIFO of N periods)--> first-order lag (time constant tau)
-            --> mocap servo target --(stiff weld)--> flange --> tool
+            --> six joint position servos (stiff, force-limited, velocity feed-forward)
+            --> flange --> wrist F/T --> tool
 
 Wrenches are returned as the *external* wrench acting on the tool, gravity compensated, in the
 TCP frame about the TCP (the frame the admittance law uses): ``wrist`` = contact + human,
@@ -23,6 +24,7 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control.so3 import exp_so3, log_so3
+from crdagger.sim.scene import SERVO_JOINTS
 
 
 class Robot(Protocol):
@@ -43,10 +45,12 @@ class Robot(Protocol):
 class ServoConfig:
     """How the simulated arm follows pose commands (a UR under servoL, roughly)."""
 
-    latency_s: float = 0.04
-    """Pure delay between a command and the servo starting to act on it."""
-    lag_s: float = 0.03
-    """First-order tracking lag time constant after the delay (0 = none)."""
+    latency_s: float = 0.008
+    """Pure delay between a command and the servo starting to act on it (a few RTDE cycles)."""
+    lag_s: float = 0.02
+    """First-order tracking lag time constant after the delay (0 = none): the smoothing a UR's
+    servoL look-ahead applies. With eq. 1 (D/K = 50 ms) this gives the paper's ~30 mm
+    tracking error at 0.375 m/s (`crdagger control tracking-error`)."""
     control_dt_s: float = 0.002
     """Control period: commands arrive at this rate; physics may substep inside it."""
 
@@ -80,7 +84,12 @@ class SimRobot:
         m = model
         name2id = mujoco.mj_name2id
         ob = mujoco.mjtObj
-        self._mocap = int(m.body_mocapid[name2id(m, ob.mjOBJ_BODY, "servo_target")])
+        self._qadr = np.array([m.jnt_qposadr[name2id(m, ob.mjOBJ_JOINT, j)] for j in SERVO_JOINTS])
+        self._vadr = np.array([m.jnt_dofadr[name2id(m, ob.mjOBJ_JOINT, j)] for j in SERVO_JOINTS])
+        self._act = np.array([name2id(m, ob.mjOBJ_ACTUATOR, j) for j in SERVO_JOINTS])
+        # Velocity feed-forward through a position servo: ctrl = q* + (kv/kp) q*' cancels the
+        # servo's damping term at the target velocity, so it tracks without steady lag.
+        self._ff = m.actuator_biasprm[self._act, 2] / -m.actuator_biasprm[self._act, 1]
         self._flange = name2id(m, ob.mjOBJ_BODY, "flange")
         self._tool = name2id(m, ob.mjOBJ_BODY, "tool")
         self._handle = name2id(m, ob.mjOBJ_BODY, "handle")
@@ -102,6 +111,7 @@ class SimRobot:
         # Mass properties below each sensor, for gravity compensation (a real F/T is biased).
         self._m_wrist = float(m.body_subtreemass[self._tool])
         self._m_handle = float(m.body_subtreemass[self._handle])
+        self._q_target = np.zeros(6)
         self._queue: deque[np.ndarray] = deque()
         self._delay_steps = int(round(self.servo.latency_s / self.dt_s))
         self._servo_T = T_w_tcp.copy()
@@ -132,34 +142,49 @@ class SimRobot:
         return float(self.data.time)
 
     # -- commands ------------------------------------------------------------------------
+    def _joint_targets(self, T_world_tcp: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
+        """Joint values placing the TCP at ``T_world_tcp``: flange position and Ry·Rx·Rz angles
+        (closed form), each angle unwrapped to the branch nearest ``q_prev``."""
+        T = T_world_tcp @ self._T_tcp_flange
+        R = T[:3, :3]
+        a = np.arctan2(R[0, 2], R[2, 2])
+        b = np.arcsin(np.clip(-R[1, 2], -1.0, 1.0))
+        c = np.arctan2(R[1, 0], R[1, 1])
+        q = np.array([T[0, 3], T[1, 3], T[2, 3], a, b, c])
+        q[3:] = q_prev[3:] + (q[3:] - q_prev[3:] + np.pi) % (2 * np.pi) - np.pi
+        return q
+
     def reset(self, T_world_tcp: np.ndarray) -> None:
-        """Teleport the arm (servo, flange, tool) to a TCP pose at rest and clear the queue."""
-        mj = self._mj
+        """Place the arm at a TCP pose at rest and clear the command queue."""
         T_world_tcp = np.asarray(T_world_tcp, dtype=float)
-        T_flange = T_world_tcp @ self._T_tcp_flange
-        pose7 = geometry.matrix_to_pose7(T_flange)
-        jnt = self.model.body_jntadr[self._flange]
-        qadr, vadr = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
-        self.data.qpos[qadr : qadr + 7] = pose7
-        self.data.qvel[vadr : vadr + 6] = 0.0
-        self.data.mocap_pos[self._mocap] = pose7[:3]
-        self.data.mocap_quat[self._mocap] = pose7[3:]
+        q = self._joint_targets(T_world_tcp, np.zeros(6))
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[self._vadr] = 0.0
+        self.data.ctrl[self._act] = q
+        self._q_target = q
         self._queue.clear()
         self._servo_T = T_world_tcp.copy()
         self._last_cmd = T_world_tcp.copy()
         self._human_world[:] = 0.0
         self.data.xfrc_applied[self._handle] = 0.0
-        mj.mj_forward(self.model, self.data)
+        self._mj.mj_forward(self.model, self.data)
 
     def command(self, T_world_tcp: np.ndarray) -> None:
         """Send the TCP pose command for the coming control period (copied)."""
         self._last_cmd = np.array(T_world_tcp, dtype=float)
 
-    def apply_human_wrench(self, wrench_world: np.ndarray) -> None:
-        """The human's push on the handle: ``(6,)`` [N, N·m] in world axes, about the handle
-        origin. It stays applied until changed."""
-        self._human_world[:] = wrench_world
-        self.data.xfrc_applied[self._handle] = wrench_world
+    def apply_human_wrench(self, wrench_world: np.ndarray, about_world: np.ndarray | None = None) -> None:
+        """The human's push on the handle: ``(6,)`` [N, N·m] in world axes, about the point
+        ``about_world`` (default: the handle's centre of mass). It stays applied until changed.
+        ``about_world = robot.tcp_pose()[:3, 3]`` applies a pure wrench at the TCP."""
+        w = np.array(wrench_world, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"human wrench must be 6 finite values, got {wrench_world!r}")
+        if about_world is not None:
+            # xfrc_applied acts at the body's centre of mass: move the torque there.
+            w[3:] += np.cross(np.asarray(about_world) - self.data.xipos[self._handle], w[:3])
+        self._human_world[:] = w
+        self.data.xfrc_applied[self._handle] = w
 
     def step(self) -> None:
         """One control period: latency FIFO, first-order lag, then physics substeps."""
@@ -171,14 +196,16 @@ class SimRobot:
             S = self._servo_T
             S[:3, 3] += a * (target[:3, 3] - S[:3, 3])
             S[:3, :3] = S[:3, :3] @ exp_so3(a * log_so3(S[:3, :3].T @ target[:3, :3]))
-            T_flange = S @ self._T_tcp_flange
-            self.data.mocap_pos[self._mocap] = T_flange[:3, 3]
-            self._mj.mju_mat2Quat(self.data.mocap_quat[self._mocap], T_flange[:3, :3].ravel())
+            q = self._joint_targets(S, self._q_target)
+            self.data.ctrl[self._act] = q + self._ff * (q - self._q_target) / self.dt_s
+            self._q_target = q
         for _ in range(self.substeps):
             self._mj.mj_step(self.model, self.data)
-        # Sensors are evaluated before integration inside mj_step; refresh them for the
-        # state we report (one extra forward pass is the price of consistent readings).
-        self._mj.mj_forward(self.model, self.data)
+        # No mj_forward here, on purpose: mj_step evaluates kinematics and sensors at the
+        # state *before* integrating, with the control that acted during the step. Readings
+        # are therefore one physics step (2 ms) old — like a real robot's feedback — and the
+        # wrench is consistent with the pose. Re-running mj_forward at the new state with the
+        # old control made the wrist sensor read a spurious ~2 N while moving at 0.15 m/s.
 
     # -- feedback ------------------------------------------------------------------------
     def tcp_pose(self) -> np.ndarray:

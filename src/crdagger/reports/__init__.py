@@ -1,0 +1,1 @@
+"""Pure functions from results to pandas tables and matplotlib figures (no I/O beyond saving)."""
