@@ -141,9 +141,13 @@ class AdmittanceController:
         self._p = np.zeros(3)
         self._R = np.eye(3)
         self._v = np.zeros(6)  # body twist [v, w]
-        self._p_ref_prev: np.ndarray | None = None
-        self._R_ref_prev: np.ndarray | None = None
+        # The previous reference, for eq. 2's finite difference and the jump check.
+        self._p_ref_prev = np.zeros(3)
+        self._R_ref_prev = np.eye(3)
+        self._have_ref_prev = False
         self._T_out = np.eye(4)
+        self._spring = np.zeros(6)
+        self._damp_v = np.zeros(6)
         self._steps = 0
 
     # -- state -------------------------------------------------------------------------------
@@ -154,8 +158,7 @@ class AdmittanceController:
         self._p = T_start[:3, 3].copy()
         self._R = T_start[:3, :3].copy()
         self._v[:] = 0.0
-        self._p_ref_prev = None
-        self._R_ref_prev = None
+        self._have_ref_prev = False
         self.fault = None
 
     @property
@@ -177,8 +180,7 @@ class AdmittanceController:
         self._K = np.zeros(6) if on else c.stiffness.copy()
         self._D = c.jog_damping.copy() if on else c.damping.copy()
         # The reference is ignored while jogging; restart its finite difference afterwards.
-        self._p_ref_prev = None
-        self._R_ref_prev = None
+        self._have_ref_prev = False
 
     def set_gains(self, stiffness=None, damping=None) -> None:
         """Change K and/or D at run time (validated like the config)."""
@@ -235,18 +237,20 @@ class AdmittanceController:
         Rt = R.T
         F = wrench_ext if wrench_ref is None else wrench_ext - wrench_ref
         acc = F * self._inv_M  # a fresh array, updated in place below
+        K, D, v = self._K, self._D, self._v
         if not self.jogging:
-            e_p = Rt @ (p_ref - self._p)
-            e_r = log_so3(Rt @ R_ref)
-            spring = np.concatenate((self._K[:3] * e_p, self._K[3:] * e_r))
+            spring = self._spring
+            spring[:3] = K[:3] * (Rt @ (p_ref - self._p))
+            spring[3:] = K[3:] * log_so3(Rt @ R_ref)
             fs = math.sqrt(float(spring[:3] @ spring[:3]))
             if fs > c.max_spring_force_n:
                 spring[:3] *= c.max_spring_force_n / fs
             ts = math.sqrt(float(spring[3:] @ spring[3:]))
             if ts > c.max_spring_torque_nm:
                 spring[3:] *= c.max_spring_torque_nm / ts
-            damp_v = -self._v
-            if self._p_ref_prev is not None:
+            damp_v = self._damp_v
+            np.negative(v, out=damp_v)
+            if self._have_ref_prev:
                 dp = p_ref - self._p_ref_prev
                 dth = log_so3(self._R_ref_prev.T @ R_ref)
                 if float(dp @ dp) > c.max_reference_jump_m**2 or float(dth @ dth) > c.max_reference_jump_rad**2:
@@ -257,15 +261,17 @@ class AdmittanceController:
                 if c.law == "eq2":
                     # v_ref by finite difference, rotated from world (translation) and the
                     # previous reference frame (rotation) into the current tool frame.
-                    v_ref = np.concatenate((Rt @ dp, Rt @ (self._R_ref_prev @ dth))) / dt
-                    damp_v = v_ref - self._v
-            self._p_ref_prev = p_ref.copy()
-            self._R_ref_prev = R_ref.copy()
-            acc += (spring + self._D * damp_v) * self._inv_M
+                    damp_v[:3] += Rt @ dp / dt
+                    damp_v[3:] += Rt @ (self._R_ref_prev @ dth) / dt
+            self._p_ref_prev[:] = p_ref
+            self._R_ref_prev[:] = R_ref
+            self._have_ref_prev = True
+            spring += D * damp_v
+            spring *= self._inv_M
+            acc += spring
         else:
-            acc -= self._D * self._v * self._inv_M
+            acc -= D * v * self._inv_M
 
-        v = self._v
         v += acc * dt
         sp = math.sqrt(float(v[:3] @ v[:3]))
         if sp > c.max_speed_m_s:

@@ -16,6 +16,7 @@ TCP frame about the TCP (the frame the admittance law uses): ``wrist`` = contact
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
@@ -146,10 +147,10 @@ class SimRobot:
         """Joint values placing the TCP at ``T_world_tcp``: flange position and Ry·Rx·Rz angles
         (closed form), each angle unwrapped to the branch nearest ``q_prev``."""
         T = T_world_tcp @ self._T_tcp_flange
-        R = T[:3, :3]
-        a = np.arctan2(R[0, 2], R[2, 2])
-        b = np.arcsin(np.clip(-R[1, 2], -1.0, 1.0))
-        c = np.arctan2(R[1, 0], R[1, 1])
+        R = T[:3, :3].tolist()
+        a = math.atan2(R[0][2], R[2][2])
+        b = math.asin(min(1.0, max(-1.0, -R[1][2])))
+        c = math.atan2(R[1][0], R[1][1])
         q = np.array([T[0, 3], T[1, 3], T[2, 3], a, b, c])
         q[3:] = q_prev[3:] + (q[3:] - q_prev[3:] + np.pi) % (2 * np.pi) - np.pi
         return q
@@ -226,12 +227,17 @@ class SimRobot:
     def _external(self, f_adr: int, t_adr: int, site: int, mass: float, W: np.ndarray) -> np.ndarray:
         d = self.data
         R = d.site_xmat[site].reshape(3, 3)
-        g_site = R.T @ self._g
+        mg = mass * (R.T @ self._g)  # the subtree's weight in the site frame
+        body = self._tool if site == self._wrist_site else self._handle
+        c = R.T @ (d.subtree_com[body] - d.site_xpos[site])
         # The sensor reads what the parent exerts on the subtree: -(m g) - F_ext at rest.
-        com_site = R.T @ (d.subtree_com[self._tool if site == self._wrist_site else self._handle] - d.site_xpos[site])
-        f = -d.sensordata[f_adr : f_adr + 3] - mass * g_site
-        t = -d.sensordata[t_adr : t_adr + 3] - np.cross(com_site, mass * g_site)
-        return W @ np.concatenate((f, t))
+        # (cross product by hand: np.cross costs ~15 µs, a tenth of the whole control step)
+        w = np.empty(6)
+        w[:3] = -d.sensordata[f_adr : f_adr + 3] - mg
+        w[3] = -d.sensordata[t_adr] - (c[1] * mg[2] - c[2] * mg[1])
+        w[4] = -d.sensordata[t_adr + 1] - (c[2] * mg[0] - c[0] * mg[2])
+        w[5] = -d.sensordata[t_adr + 2] - (c[0] * mg[1] - c[1] * mg[0])
+        return W @ w
 
     def wrist_wrench(self) -> np.ndarray:
         """External wrench on the tool (contact + human) ``(6,)``, TCP frame, about the TCP."""
