@@ -1,0 +1,228 @@
+"""The Compliant Residual Policy (paper §3.2, Fig. "Policy Update Methods").
+
+Inputs at 50 Hz (shapes for a batch of B):
+
+- ``embedding``: ``(B, E)`` the base policy's *frozen* observation embedding;
+- ``poses``: ``(B, P, 9)`` the last P measured TCP poses, each relative to the current base
+  pose command (pose9 of ``inv(T_base) @ T_meas``);
+- ``wrench``: ``(B, W, 6)`` [N, N·m] the contact wrench (wrist minus handle) in the TCP frame,
+  W = 32 samples taken every 4 robot steps (~250 ms) — absent for the no-force ablation.
+
+Output: ``(B, H, 15)`` — H = 5 frames 20 ms apart of a 9-D delta pose (relative to the base
+command at the same time) and a 6-D target wrench; ``(B, H, 9)`` without force.
+
+Force encoder as the authors': 5 causal temporal convolutions (kernel 2, stride 2, LeakyReLU
+0.1) taking 32 samples down to one 768-D feature. Heads: ``mlp`` (3×256, GELU, dropout 0.1,
+MSE on normalised actions — the paper's), ``gaussian`` (the same MLP predicting mean and
+log-variance, beta-NLL; actions sampled when a generator is given), ``flow`` (a small
+transformer over the H action tokens trained by flow matching, Euler ODE sampling).
+The policy owns its normalisation statistics (buffers), so they travel with the weights.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+
+Head = Literal["mlp", "gaussian", "flow"]
+HEADS: tuple[str, ...] = ("mlp", "gaussian", "flow")
+IDENTITY_POSE9 = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+@dataclass
+class ResidualConfig:
+    embed_dim: int
+    """Width of the base policy's observation embedding."""
+    use_force: bool = True
+    """False is the paper's "Residual Policy" ablation: no force input, no wrench output."""
+    head: Head = "mlp"
+    force_window: int = 32
+    force_channels: tuple[int, ...] = (16, 32, 64, 128, 768)
+    pose_history: int = 3
+    horizon: int = 5
+    hidden: int = 256
+    depth: int = 3
+    dropout: float = 0.1
+    flow_steps: int = 10
+    flow_width: int = 128
+    flow_layers: int = 2
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
+        if self.embed_dim < 1 or self.horizon < 1 or self.pose_history < 1:
+            raise ValueError("embed_dim, horizon and pose_history must be >= 1")
+        if self.use_force and self.force_window != 2 ** len(self.force_channels):
+            raise ValueError(
+                f"force_window {self.force_window} must be 2**(number of conv layers) = "
+                f"{2 ** len(self.force_channels)} so the stride-2 stack reduces it to one step"
+            )
+        self.force_channels = tuple(self.force_channels)
+
+    @property
+    def action_dim(self) -> int:
+        return 15 if self.use_force else 9
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class CausalForceEncoder(nn.Module):
+    """``(B, W, 6) -> (B, C_last)``: stride-2 causal convolutions, each output sees only the
+    past (kernel 2, stride 2 never looks ahead)."""
+
+    def __init__(self, channels: tuple[int, ...]):
+        super().__init__()
+        layers, c_in = [], 6
+        for c in channels:
+            layers += [nn.Conv1d(c_in, c, kernel_size=2, stride=2), nn.LeakyReLU(0.1)]
+            c_in = c
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, wrench: torch.Tensor) -> torch.Tensor:
+        return self.net(wrench.transpose(1, 2)).squeeze(-1)
+
+
+def _mlp(d_in: int, hidden: int, depth: int, d_out: int, dropout: float) -> nn.Sequential:
+    layers, d = [], d_in
+    for _ in range(depth):
+        layers += [nn.Linear(d, hidden), nn.GELU(), nn.Dropout(dropout)]
+        d = hidden
+    layers.append(nn.Linear(d, d_out))
+    return nn.Sequential(*layers)
+
+
+class _FlowHead(nn.Module):
+    """Velocity field ``v(x_t, t | features)`` over the H action tokens."""
+
+    def __init__(self, cfg: ResidualConfig, d_feat: int):
+        super().__init__()
+        w = cfg.flow_width
+        self.inp = nn.Linear(cfg.action_dim, w)
+        self.cond = nn.Linear(d_feat, w)
+        self.time = nn.Sequential(nn.Linear(16, w), nn.GELU(), nn.Linear(w, w))
+        self.pos = nn.Parameter(torch.zeros(1, cfg.horizon, w))
+        layer = nn.TransformerEncoderLayer(w, nhead=4, dim_feedforward=2 * w, dropout=cfg.dropout, batch_first=True, norm_first=True)
+        self.blocks = nn.TransformerEncoder(layer, cfg.flow_layers, enable_nested_tensor=False)
+        self.out = nn.Linear(w, cfg.action_dim)
+
+    @staticmethod
+    def _t_embed(t: torch.Tensor) -> torch.Tensor:
+        freqs = torch.exp(torch.linspace(0, math.log(100.0), 8, device=t.device))
+        ang = t[:, None] * freqs[None] * math.pi
+        return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        h = self.inp(x) + self.pos + (self.cond(feat) + self.time(self._t_embed(t)))[:, None]
+        return self.out(self.blocks(h))
+
+
+class CompliantResidualPolicy(nn.Module):
+    """See the module docstring for inputs and outputs."""
+
+    def __init__(self, config: ResidualConfig):
+        super().__init__()
+        self.config = c = config
+        d_feat = c.embed_dim + c.pose_history * 9
+        if c.use_force:
+            self.force_encoder = CausalForceEncoder(c.force_channels)
+            d_feat += c.force_channels[-1]
+        out = c.horizon * c.action_dim
+        if c.head == "mlp":
+            self.head = _mlp(d_feat, c.hidden, c.depth, out, c.dropout)
+        elif c.head == "gaussian":
+            self.head = _mlp(d_feat, c.hidden, c.depth, 2 * out, c.dropout)
+        else:
+            self.trunk = _mlp(d_feat, c.hidden, 1, c.hidden, c.dropout)
+            self.head = _FlowHead(c, c.hidden)
+        # Normalisation statistics (fit from the training data, saved with the weights).
+        self.register_buffer("pose_mean", torch.zeros(9))
+        self.register_buffer("pose_std", torch.ones(9))
+        self.register_buffer("wrench_std", torch.ones(6))
+        self.register_buffer("action_mean", torch.zeros(c.action_dim))
+        self.register_buffer("action_std", torch.ones(c.action_dim))
+
+    # -- normalisation -------------------------------------------------------------------
+    @torch.no_grad()
+    def fit_normalizer(self, poses: torch.Tensor, actions: torch.Tensor, wrench: torch.Tensor | None = None) -> None:
+        """Mean/std from training tensors; a floor keeps near-constant dimensions finite."""
+        self.pose_mean.copy_(poses.reshape(-1, 9).mean(0))
+        self.pose_std.copy_(poses.reshape(-1, 9).std(0).clamp_min(1e-3))
+        a = actions.reshape(-1, self.config.action_dim)
+        self.action_mean.copy_(a.mean(0))
+        floor = torch.full((self.config.action_dim,), 1e-3)
+        if self.config.use_force:
+            floor[9:] = 0.1  # [N], [N·m]: below sensor resolution
+            self.wrench_std.copy_(wrench.reshape(-1, 6).std(0).clamp_min(0.1))
+        self.action_std.copy_(torch.maximum(a.std(0), floor))
+
+    def _features(self, embedding, poses, wrench):
+        c = self.config
+        parts = [embedding, ((poses - self.pose_mean) / self.pose_std).flatten(1)]
+        if c.use_force:
+            if wrench is None:
+                raise ValueError("this residual uses force: pass the wrench window")
+            parts.append(self.force_encoder(wrench / self.wrench_std))
+        f = torch.cat(parts, dim=-1)
+        return self.trunk(f) if c.head == "flow" else f
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_std + self.action_mean
+
+    # -- training and inference ----------------------------------------------------------
+    def loss(self, embedding, poses, wrench, actions, weight=None) -> torch.Tensor:
+        """Mean training loss over the batch; ``actions``: ``(B, H, A)`` unnormalised labels."""
+        c = self.config
+        f = self._features(embedding, poses, wrench)
+        y = self.normalize_actions(actions)
+        B = y.shape[0]
+        if c.head == "mlp":
+            per = ((self.head(f).view(B, c.horizon, c.action_dim) - y) ** 2).mean(dim=(1, 2))
+        elif c.head == "gaussian":
+            mu, logvar = self.head(f).view(B, c.horizon, 2, c.action_dim).unbind(2)
+            logvar = logvar.clamp(-10.0, 5.0)
+            # beta-NLL (Seitzer et al. 2022, beta = 0.5): plain NLL lets a hard dimension
+            # "explain" its error by variance and stop learning its mean.
+            nll = 0.5 * (logvar + (y - mu) ** 2 * torch.exp(-logvar))
+            per = (nll * torch.exp(0.5 * logvar).detach()).mean(dim=(1, 2))
+        else:
+            x0 = torch.randn_like(y)
+            t = torch.rand(B, device=y.device)
+            xt = (1 - t)[:, None, None] * x0 + t[:, None, None] * y
+            per = ((self.head(xt, t, f) - (y - x0)) ** 2).mean(dim=(1, 2))
+        return per.mean() if weight is None else (per * weight).sum() / weight.sum()
+
+    @torch.no_grad()
+    def predict(self, embedding, poses, wrench=None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``(B, H, A)`` unnormalised actions. The Gaussian head samples when a generator is
+        given (the paper samples) and returns the mean otherwise; flow always integrates from
+        noise drawn from ``generator`` (seed it for reproducible rollouts)."""
+        c = self.config
+        f = self._features(embedding, poses, wrench)
+        B = f.shape[0]
+        if c.head == "mlp":
+            y = self.head(f).view(B, c.horizon, c.action_dim)
+        elif c.head == "gaussian":
+            mu, logvar = self.head(f).view(B, c.horizon, 2, c.action_dim).unbind(2)
+            y = mu
+            if generator is not None:
+                noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+                y = mu + torch.exp(0.5 * logvar.clamp(-10.0, 5.0)) * noise
+        else:
+            y = torch.randn((B, c.horizon, c.action_dim), generator=generator, dtype=f.dtype)
+            dt = 1.0 / c.flow_steps
+            for k in range(c.flow_steps):
+                t = torch.full((B,), k * dt, dtype=f.dtype)
+                y = y + dt * self.head(y, t, f)
+        return self.denormalize_actions(y)
+
+    def trainable_bytes(self) -> int:
+        return sum(p.numel() * p.element_size() for p in self.parameters() if p.requires_grad)
