@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import control
+from crdagger.cli import control, data, decompose
 
 app = typer.Typer(
     name="crdagger",
@@ -18,6 +18,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(control.app, name="control")
+app.add_typer(data.app, name="data")
+app.command("decompose")(decompose.decompose)
 
 
 def main() -> None:

@@ -1,0 +1,227 @@
+"""``crdagger data ...``: inspect, check, merge, plot and export episode stores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from crdagger.cli.common import console, err_console, fail, print_json
+
+app = typer.Typer(help="Episode stores: info, validate, merge, plot, export.", no_args_is_help=True)
+
+StoreArg = Annotated[Path, typer.Argument(help="Path of an episode store (a zarr directory).")]
+Json = Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")]
+
+
+def _human_bytes(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+@app.command("info")
+def info_cmd(store: StoreArg, json: Json = False) -> None:
+    """Episodes, streams (rows, estimated rates, sizes), modes and success of a store."""
+    from rich.table import Table
+
+    from crdagger.data.errors import StoreError
+    from crdagger.data.info import store_info
+
+    try:
+        info = store_info(store)
+    except StoreError as e:
+        fail(str(e))
+    if json:
+        print_json(info)
+        return
+    rate = f"{info['success_rate']:.0%}" if info["success_rate"] is not None else "-"
+    console.print(
+        f"[bold]{info['path']}[/]  task [cyan]{info['task']}[/]  schema v{info['schema_version']}"
+        f"  {info['episodes']} episodes ({info['duration_s_total']:.1f} s)  success {rate}"
+        f"  {_human_bytes(info['bytes'])} on disk"
+    )
+    if info["corrupt_episodes"]:
+        console.print(
+            f"[red]corrupt episodes:[/] {info['corrupt_episodes']} (run `crdagger data validate`)"
+        )
+    table = Table(title="streams")
+    for col in ("stream", "episodes", "rows", "rate [Hz]", "size"):
+        table.add_column(col, justify="left" if col == "stream" else "right")
+    for name, s in info["streams"].items():
+        if s["rate_hz"] is not None:
+            r = f"{s['rate_hz']:.1f}"
+        elif s["events_per_episode"] is not None:
+            r = f"{s['events_per_episode']:.1f} events/ep"
+        else:
+            r = "-"
+        table.add_row(name, str(s["episodes"]), str(s["rows"]), r, _human_bytes(s["bytes"]))
+    console.print(table)
+    modes = Table(title="correction modes")
+    modes.add_column("mode")
+    modes.add_column("episodes", justify="right")
+    for m, k in info["modes"].items():
+        modes.add_row(m, str(k))
+    console.print(modes)
+    lab = info["labels"]
+    if lab and "error" in lab:
+        console.print(f"[red]labels:[/] {lab['error']}")
+    elif lab:
+        cfg = lab.get("config") or {}
+        console.print(
+            f"labels: run {lab['run']} ({cfg.get('strategy')}, look-ahead "
+            f"{cfg.get('lookahead_ms')} ms, wrench window {cfg.get('wrench_window_s')} s, "
+            f"reference {cfg.get('reference')}): {lab['episodes']} episodes, "
+            f"{lab['warnings']} tracking warnings"
+        )
+    else:
+        console.print("labels: none (run `crdagger decompose`)")
+
+
+@app.command("validate")
+def validate_cmd(
+    store: StoreArg,
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick", help="Check metadata, row counts and chunk files only; skip decoding."
+        ),
+    ] = False,
+    json: Json = False,
+) -> None:
+    """Check schema version, required streams, shapes, chunks, timestamps, finite values.
+
+    Exit code 0 when the store is sound, 1 when there are problems (each named).
+    """
+    from rich.table import Table
+
+    from crdagger.data.validate import validate_store
+
+    report = validate_store(store, deep=not quick)
+    if json:
+        print_json(report.to_json())
+    else:
+        for note in report.notes:
+            console.print(f"[dim]note:[/] {note}")
+        if report.ok:
+            console.print(f"[green]ok[/] {report.path}: {report.episodes} episodes")
+        else:
+            table = Table(title=f"{len(report.problems)} problem(s) in {report.path}")
+            for col in ("episode", "stream", "field", "problem"):
+                table.add_column(col)
+            for p in report.problems:
+                table.add_row(
+                    "-" if p.episode is None else str(p.episode),
+                    p.stream or "-",
+                    p.field or "-",
+                    p.message,
+                )
+            err_console.print(table)
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+@app.command("merge")
+def merge_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Stores to merge (read only).")],
+    out: Annotated[Path, typer.Option("--out", help="New store to create (must not exist).")],
+    allow_mixed_tasks: Annotated[
+        bool,
+        typer.Option("--allow-mixed-tasks", help="Merge stores of different tasks (task 'mixed')."),
+    ] = False,
+    json: Json = False,
+) -> None:
+    """Copy the episodes of several stores into a new one (labels are not carried over)."""
+    from crdagger.data.errors import StoreError
+    from crdagger.data.merge import merge_stores
+
+    try:
+        merged = merge_stores(inputs, out, allow_mixed_tasks=allow_mixed_tasks)
+    except StoreError as e:
+        fail(str(e))
+    if json:
+        print_json({"out": str(merged.path), "episodes": len(merged), "task": merged.task})
+    else:
+        console.print(f"wrote {merged.path}: {len(merged)} episodes, task {merged.task}")
+
+
+@app.command("plot")
+def plot_cmd(
+    store: StoreArg,
+    episode: Annotated[int, typer.Option("--episode", "-e", help="Episode index.")],
+    out: Annotated[
+        Path | None, typer.Option(help="PNG to write (default reports/<store>-episode-<K>.png).")
+    ] = None,
+) -> None:
+    """Pose (measured, reference, command), wrenches and button presses of one episode."""
+    from crdagger.data.errors import StoreError
+    from crdagger.data.plots import plot_episode
+    from crdagger.data.store import EpisodeStore
+
+    try:
+        s = EpisodeStore.open(store)
+        if episode not in s:
+            fail(
+                f"store {store} has no episode {episode} (episodes {s.episode_ids[:1]}..{s.episode_ids[-1:]})"
+            )
+        out = (
+            out
+            or Path("reports") / f"{Path(store).name.removesuffix('.zarr')}-episode-{episode}.png"
+        )
+        path = plot_episode(s, episode, out)
+    except StoreError as e:
+        fail(str(e))
+    console.print(f"wrote {path}")
+
+
+@app.command("export")
+def export_cmd(
+    store: StoreArg,
+    out: Annotated[Path, typer.Option("--out", help="Output zarr (must not exist).")],
+    format: Annotated[
+        str, typer.Option("--format", help="Output layout: diffusion-policy.")
+    ] = "diffusion-policy",
+    rate_hz: Annotated[
+        float, typer.Option(help="Output rate [Hz] (sample-and-hold of the robot stream).")
+    ] = 10.0,
+    pose_repr: Annotated[
+        str,
+        typer.Option(help="Pose columns: pose9 (pos + 6-D rotation) or pose7 (pos + quaternion)."),
+    ] = "pose9",
+    zarr_format: Annotated[int, typer.Option(help="2 (Diffusion Policy pins zarr 2) or 3.")] = 2,
+    success_only: Annotated[
+        bool, typer.Option("--success-only", help="Only successful episodes.")
+    ] = False,
+    mode: Annotated[
+        list[str] | None, typer.Option(help="Only these correction modes (repeatable).")
+    ] = None,
+    json: Json = False,
+) -> None:
+    """Write the Diffusion Policy ReplayBuffer layout (data/<key>, meta/episode_ends)."""
+    from crdagger.data.errors import StoreError
+    from crdagger.data.export import ExportConfig, export_diffusion_policy
+
+    if format != "diffusion-policy":
+        fail(f"unknown --format {format!r}; supported: diffusion-policy")
+    try:
+        cfg = ExportConfig(
+            rate_hz=rate_hz,
+            pose_repr=pose_repr,  # type: ignore[arg-type]
+            zarr_format=zarr_format,  # type: ignore[arg-type]
+            success_only=success_only,
+            modes=tuple(mode) if mode else None,
+        )
+        report = export_diffusion_policy(store, out, cfg)
+    except (StoreError, ValueError) as e:
+        fail(str(e))
+    if json:
+        print_json(report.to_json())
+        return
+    for note in report.notes:
+        console.print(f"[yellow]note:[/] {note}")
+    keys = ", ".join(f"{k} {tuple(v)}" for k, v in report.keys.items())
+    console.print(
+        f"wrote {report.out}: {len(report.episodes)} episodes, {report.steps} steps; {keys}"
+    )
