@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import control, data, decompose
+from crdagger.cli import collect, control, data, decompose, tasks
 
 app = typer.Typer(
     name="crdagger",
@@ -20,6 +20,8 @@ app = typer.Typer(
 app.add_typer(control.app, name="control")
 app.add_typer(data.app, name="data")
 app.command("decompose")(decompose.decompose)
+app.add_typer(tasks.app, name="tasks")
+app.command("collect")(collect.collect)
 
 
 def main() -> None:

@@ -50,6 +50,7 @@ __all__ = [
     "DecomposeReport",
     "EpisodeLabels",
     "TrackingWarning",
+    "base_reference",
     "correction_mask",
     "decompose_episode",
     "decompose_store",
@@ -146,7 +147,7 @@ def interpolate_poses(t_src: np.ndarray, pose7_src: np.ndarray, t_query: np.ndar
     return geometry.make_pose(pos, R)
 
 
-def _base_reference(
+def base_reference(
     t_query: np.ndarray, plan_t: np.ndarray, poses: np.ndarray, pose_t: np.ndarray
 ) -> np.ndarray:
     """The base policy's pose at each query time: the latest re-plan issued at or before the
@@ -213,7 +214,7 @@ def decompose_episode(
     else:
         if base_commands is None:
             raise ValueError(f"episode {episode}: reference='base_commands' needs that stream")
-        T_ref = _base_reference(
+        T_ref = base_reference(
             t_la, base_commands["t"], base_commands["poses"], base_commands["pose_t"]
         )
     T_meas = geometry.pose7_to_matrix(robot["pose_meas"])

@@ -1,0 +1,40 @@
+"""The paper's tasks, registered by name (``get_task("gear-insert")``)."""
+
+from __future__ import annotations
+
+from crdagger.sim.tasks.base import Case, Policy, StageHistory, Task, TaskConfig, TaskPhysics
+
+__all__ = [
+    "Case",
+    "Policy",
+    "StageHistory",
+    "Task",
+    "TaskConfig",
+    "TaskPhysics",
+    "get_task",
+    "task_names",
+    "TASKS",
+]
+
+
+def _registry() -> dict[str, type[Task]]:
+    from crdagger.sim.tasks.book_flip import BookFlipTask
+    from crdagger.sim.tasks.gear_insert import GearInsertTask
+
+    return {t.name: t for t in (GearInsertTask, BookFlipTask)}
+
+
+TASKS: dict[str, type[Task]] = _registry()
+
+
+def task_names() -> list[str]:
+    return list(TASKS)
+
+
+def get_task(name: str, **kwargs) -> Task:
+    """Instantiate a registered task; an unknown name raises ``KeyError`` listing valid ones."""
+    try:
+        cls = TASKS[name]
+    except KeyError:
+        raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
+    return cls(**kwargs)

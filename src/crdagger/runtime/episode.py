@@ -1,0 +1,330 @@
+"""One episode of the 500 Hz loop, recorded stream by stream.
+
+Per control tick (2 ms)::
+
+    obs      = task.observe(...)            every 1/obs_rate_hz (10 Hz): the policy's input
+    T_ref, w_ref = policy.act(t, physics, obs)   (the expert: every tick; later the base policy
+                                             at 1 Hz fills a command buffer and the residual at
+                                             50 Hz adds deltas — see ``_references``)
+    human    = human.act(t, physics)        optional wrench on the handle (world frame)
+    w        = robot.wrist_wrench()         contact + human, TCP frame
+    T_cmd    = controller.step(T_ref, w, w_ref)
+    robot.command(T_cmd); robot.step()
+
+Streams (names match :mod:`crdagger.data.schema`, so a recording converts to a stored episode
+field for field): ``robot`` at 500 Hz — ``t`` [s], ``pose_meas``/``pose_cmd``/``pose_ref``
+pose7 ``[x, y, z, qw, qx, qy, qz]`` in world, ``twist_meas`` (6,) [m/s, rad/s] TCP frame,
+``wrench_wrist`` / ``wrench_contact`` (6,) [N, N·m] TCP frame; ``human_wrench`` at 500 Hz
+(``wrench`` (6,) TCP frame, zeros without a human); ``obs`` at the policy rate; ``buttons``
+events (``state`` int8; empty without a human).
+
+Why the loop is hand-written and lean: Python overhead, not physics, dominates a 500 Hz step
+(DESIGN.md §8), so arrays are preallocated and rotations are stored as matrices and converted
+to quaternions once at the end.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from crdagger import geometry
+from crdagger.control import AdmittanceConfig, AdmittanceController
+from crdagger.sim.robot import ServoConfig
+from crdagger.sim.tasks.base import Case, Policy, Task, TaskPhysics
+
+
+class Human(Protocol):
+    """A (simulated) human at the handle: returns the wrench ``(6,)`` [N, N·m] in world axes to
+    apply this tick and whether the correction button is held."""
+
+    def reset(self, physics: TaskPhysics) -> None: ...
+
+    def act(self, t_s: float, physics: TaskPhysics) -> tuple[np.ndarray, bool]: ...
+
+
+@dataclass
+class RuntimeConfig:
+    """Loop settings.
+
+    Attributes:
+        obs_rate_hz: observation (policy input) rate [Hz]; None = the task's.
+        duration_s: timeout [s]; None = the task's.
+        stage_rate_hz: how often stage predicates are latched [Hz].
+        stop_when_done: end ``task.config.settle_s`` after the policy reports done.
+        servo: the simulated arm's latency/lag.
+        admittance: controller gains (paper defaults).
+        check_health: record the deepest penetration (sampled at the stage rate).
+    """
+
+    obs_rate_hz: float | None = None
+    duration_s: float | None = None
+    stage_rate_hz: float = 50.0
+    stop_when_done: bool = True
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
+    check_health: bool = True
+
+    def __post_init__(self):
+        for name in ("obs_rate_hz", "duration_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0 or None, got {v}")
+        if not (math.isfinite(self.stage_rate_hz) and self.stage_rate_hz > 0):
+            raise ValueError(f"stage_rate_hz must be > 0, got {self.stage_rate_hz}")
+        if abs(self.servo.control_dt_s - self.admittance.dt_s) > 1e-12:
+            raise ValueError("servo.control_dt_s and admittance.dt_s must be equal")
+
+
+@dataclass
+class EpisodeRecording:
+    """Everything one episode produced: ``streams[name][field]`` numpy arrays and ``meta``.
+
+    ``meta`` keys: task, case (the case's fields), case_index, seed, mode, stage_results,
+    success, wall_time_s, sim_time_s, fault (controller fault or None), health, obs_fields,
+    servo (latency/lag the arm ran with).
+    """
+
+    streams: dict[str, dict[str, np.ndarray]]
+    meta: dict[str, Any]
+
+    @property
+    def success(self) -> bool:
+        return bool(self.meta["success"])
+
+    @property
+    def stage_results(self) -> dict[str, bool]:
+        return dict(self.meta["stage_results"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"meta": ..., "streams": ...}`` (arrays kept as numpy)."""
+        return {"meta": self.meta, "streams": self.streams}
+
+    def save_npz(self, path) -> None:
+        """Save as one ``.npz`` (``stream/field`` keys + ``meta`` as JSON)."""
+        import json
+
+        flat = {f"{s}/{k}": v for s, fields in self.streams.items() for k, v in fields.items()}
+        np.savez_compressed(path, __meta__=np.array(json.dumps(self.meta, default=_json)), **flat)
+
+    @classmethod
+    def load_npz(cls, path) -> EpisodeRecording:
+        import json
+
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["__meta__"]))
+            streams: dict[str, dict[str, np.ndarray]] = {}
+            for key in z.files:
+                if key == "__meta__":
+                    continue
+                s, f = key.split("/", 1)
+                streams.setdefault(s, {})[f] = z[key]
+        return cls(streams=streams, meta=meta)
+
+    def to_episode(self, policy: str = ""):
+        """Convert to the episode store's :class:`crdagger.data.episode.Episode`."""
+        from crdagger.data.episode import Episode
+        from crdagger.data.schema import EpisodeMeta
+
+        m = self.meta
+        meta = EpisodeMeta(
+            task=m["task"],
+            correction_mode=m["mode"],
+            success=bool(m["success"]),
+            case_index=m["case_index"]
+            if m["case_index"] is not None and m["case_index"] >= 0
+            else None,
+            seed=m["seed"],
+            policy=policy or m.get("policy", ""),
+            stage_results=m["stage_results"],
+            wall_time_s=m["wall_time_s"],
+            extra={
+                k: m[k] for k in ("case", "sim_time_s", "fault", "health", "obs_fields") if k in m
+            },
+        )
+        return Episode(meta=meta, streams=self.streams)
+
+
+def _json(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x).__name__)
+
+
+def run_episode(
+    task: Task,
+    case: Case,
+    policy: Policy,
+    seed: int,
+    human: Human | None = None,
+    config: RuntimeConfig | None = None,
+    mode: str = "expert",
+    physics: TaskPhysics | None = None,
+) -> EpisodeRecording:
+    """Run one episode and return its recording.
+
+    Args:
+        task, case: what to run (``physics`` may be passed to reuse a compiled model of ``case``).
+        policy: gives ``(T_ref (4, 4), wrench_ref (6,))`` every tick (see :class:`Policy`).
+        seed: seeds the observation noise of this episode (the perception *bias* is the case's).
+        human: optional simulated human on the handle.
+        mode: the correction mode recorded in the metadata (``expert``, ``none``, ``delta``...).
+    """
+    import mujoco
+
+    cfg = config or RuntimeConfig()
+    wall0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    if physics is None or physics.case != case:
+        physics = task.make_physics(case, servo=cfg.servo)
+    task.reset(physics, rng)
+    robot = physics.robot
+    dt = robot.dt_s
+    duration = cfg.duration_s or task.config.duration_s
+    obs_rate = cfg.obs_rate_hz or task.config.obs_rate_hz
+    n_max = int(round(duration / dt))
+    obs_every = max(1, int(round(1.0 / (obs_rate * dt))))
+    stage_every = max(1, int(round(1.0 / (cfg.stage_rate_hz * dt))))
+    settle_steps = int(round(task.config.settle_s / dt))
+
+    ctrl = AdmittanceController(cfg.admittance)
+    T0 = robot.tcp_pose()
+    ctrl.reset(T0)
+    policy.reset(physics)
+    if human is not None:
+        human.reset(physics)
+    history = task.new_history()
+
+    # Preallocated streams (rotations as flattened matrices until the end).
+    t_arr = np.empty(n_max)
+    p_meas, R_meas = np.empty((n_max, 3)), np.empty((n_max, 9))
+    p_cmd, R_cmd = np.empty((n_max, 3)), np.empty((n_max, 9))
+    p_ref, R_ref = np.empty((n_max, 3)), np.empty((n_max, 9))
+    twist = np.empty((n_max, 6))
+    w_wrist, w_contact, w_human = np.empty((n_max, 6)), np.empty((n_max, 6)), np.zeros((n_max, 6))
+    n_obs_max = n_max // obs_every + 1
+    obs_t, obs_arr = np.empty(n_obs_max), np.empty((n_obs_max, task.obs_dim), dtype=np.float32)
+    btn_t: list[float] = []
+    btn_s: list[int] = []
+    button = False
+
+    data, model = physics.data, physics.model
+    tcp = physics.robot._tcp
+    max_pen = 0.0
+    obs = task.observe(physics, rng)
+    k_obs = 0
+    done_at: int | None = None
+    zero6 = np.zeros(6)
+    n = 0
+    for k in range(n_max):
+        t = k * dt
+        if k % obs_every == 0:
+            obs = task.observe(physics, rng)
+            obs_t[k_obs] = t
+            obs_arr[k_obs] = obs
+            k_obs += 1
+        T_ref, w_ref = _references(policy, t, physics, obs)
+        if human is not None:
+            wh, pressed = human.act(t, physics)
+            robot.apply_human_wrench(wh)
+            if pressed != button:
+                button = pressed
+                btn_t.append(t)
+                btn_s.append(int(pressed))
+        w = robot.wrist_wrench()
+        T_cmd = ctrl.step(T_ref, w, w_ref if w_ref is not None else zero6)
+        # Record the state the policy saw with what it asked for and what was commanded.
+        t_arr[k] = t
+        p_meas[k] = data.site_xpos[tcp]
+        R_meas[k] = data.site_xmat[tcp]
+        twist[k] = robot.tcp_twist()
+        w_wrist[k] = w
+        if human is not None:
+            wh_tcp = robot.handle_wrench()
+            w_human[k] = wh_tcp
+            w_contact[k] = w - wh_tcp
+        else:
+            w_contact[k] = w  # nobody on the handle: contact is the whole external wrench
+        p_ref[k] = T_ref[:3, 3]
+        R_ref[k] = T_ref[:3, :3].ravel()
+        p_cmd[k] = T_cmd[:3, 3]
+        R_cmd[k] = T_cmd[:3, :3].ravel()
+        robot.command(T_cmd)
+        robot.step()
+        n = k + 1
+        if k % stage_every == 0:
+            task.update_history(physics, history)
+            if cfg.check_health and data.ncon:
+                # Vectorised over contacts; at the stage rate, a penetration bound needs no more.
+                d = -float(data.contact.dist.min())
+                if d > max_pen:
+                    max_pen = d
+        if cfg.stop_when_done and done_at is None and policy.done:
+            done_at = k
+        if done_at is not None and k - done_at >= settle_steps:
+            break
+    task.update_history(physics, history)
+    stages = task.stage_results(physics, history)
+    ok = task.success(stages)
+
+    def pose7(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        T = np.zeros((n, 4, 4))
+        T[:, :3, :3] = R[:n].reshape(n, 3, 3)
+        T[:, :3, 3] = p[:n]
+        T[:, 3, 3] = 1.0
+        return geometry.matrix_to_pose7(T)
+
+    streams = {
+        "robot": {
+            "t": t_arr[:n].copy(),
+            "pose_meas": pose7(p_meas, R_meas),
+            "twist_meas": twist[:n].copy(),
+            "pose_cmd": pose7(p_cmd, R_cmd),
+            "pose_ref": pose7(p_ref, R_ref),
+            "wrench_wrist": w_wrist[:n].copy(),
+            "wrench_contact": w_contact[:n].copy(),
+        },
+        "human_wrench": {"t": t_arr[:n].copy(), "wrench": w_human[:n].copy()},
+        "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
+        "buttons": {"t": np.asarray(btn_t, dtype=float), "state": np.asarray(btn_s, dtype=np.int8)},
+    }
+    warnings = {
+        str(mujoco.mjtWarning(i).name): int(data.warning[i].number)
+        for i in range(len(data.warning))
+        if int(data.warning[i].number) > 0
+    }
+    meta = {
+        "task": task.name,
+        "case": case.to_json(),
+        "case_index": case.index,
+        "seed": int(seed),
+        "mode": mode,
+        "stage_results": stages,
+        "success": ok,
+        "wall_time_s": time.perf_counter() - wall0,
+        "sim_time_s": n * dt,
+        "fault": ctrl.fault,
+        "health": {
+            "max_penetration_m": float(max_pen),
+            "warnings": warnings,
+            "finite": bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()),
+        },
+        "obs_fields": [list(f) for f in task.obs_fields],
+        # Replay re-simulates from pose_cmd: it needs the servo model the episode ran with.
+        "servo": {"latency_s": cfg.servo.latency_s, "lag_s": cfg.servo.lag_s},
+    }
+    del model
+    return EpisodeRecording(streams=streams, meta=meta)
+
+
+def _references(policy: Policy, t: float, physics: TaskPhysics, obs: np.ndarray):
+    """Where the policy stack plugs in. Today: one policy queried every tick (the expert).
+    Later: the base policy re-plans at ~1 Hz into a TimedPoseBuffer read here every tick, and
+    the residual (50 Hz) adds its delta pose and target wrench on top."""
+    return policy.act(t, physics, obs)

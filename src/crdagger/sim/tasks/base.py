@@ -1,0 +1,291 @@
+"""The task interface (dm_control-like split: the task builds the scene and reads physics; the
+runtime owns the loop).
+
+A :class:`Task` defines, for one of the paper's manipulation problems:
+
+- the MuJoCo scene for a :class:`Case` (``scene_spec``; ``make_physics`` compiles it and wraps it
+  with a :class:`~crdagger.sim.robot.SimRobot` in a :class:`TaskPhysics`);
+- ``stages``: ordered stage names; ``update_history`` latches per-stage predicates computed from
+  physics while the episode runs (not from any script's progress); ``stage_results`` turns the
+  latched history plus the final physics state into ordered ``{stage: reached}`` (a stage counts
+  only if every earlier stage did);
+- ``test_cases()``: a fixed seeded list of evaluation cases (the same for every method; pass
+  ``case_seed`` to draw fresh cases from the same test distribution) and
+  ``sample_training_case(rng)``: the separate distribution demos are collected on;
+- ``observe``: the low-dimensional, *noisy* observation a camera-based policy would have (per-episode
+  bias drawn at ``reset`` + per-frame noise; never privileged truth);
+- ``privileged``: true poses and contact state for the expert and the simulated human;
+- ``expert(case, rng)``: a scripted :class:`Policy` that returns ``(T_ref (4, 4), wrench_ref (6,))``
+  every control tick, run through the admittance controller;
+- ``why_position_only_fails``: the paper's failure modes this task makes reachable.
+
+Frames and units: world frame z up, metres, radians; wrenches ``[N, N·m]`` in the TCP frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal, Protocol
+
+import numpy as np
+
+from crdagger.sim.robot import ServoConfig, SimRobot
+from crdagger.sim.scene import SceneSpec, build_model
+
+Split = Literal["test", "train"]
+EstimateSource = Literal["privileged", "observed"]
+
+
+@dataclass(frozen=True)
+class Case:
+    """One initial configuration. Task modules subclass it with their own fields.
+
+    Attributes:
+        index: position in the fixed test list (``-1`` for training or freshly drawn cases).
+        seed: seed of everything random inside the episode that the case fixes (perception bias,
+            expert variation), so a test case replays identically for every method.
+        split: ``"test"`` or ``"train"``.
+        family: the test-case family (e.g. ``"one-book-far"``), ``""`` if none.
+    """
+
+    index: int
+    seed: int
+    split: Split
+    family: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-safe dict of every field (for episode metadata)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, tuple):
+                v = [list(x) if isinstance(x, tuple) else x for x in v]
+            out[f.name] = v
+        return out
+
+
+@dataclass
+class TaskPhysics:
+    """A compiled scene for one case: MuJoCo model/data, the robot, ids resolved once, and the
+    per-episode state drawn at reset (``episode``: perception biases etc.)."""
+
+    model: Any
+    data: Any
+    robot: SimRobot
+    case: Case
+    ids: dict[str, int] = field(default_factory=dict)
+    episode: dict[str, Any] = field(default_factory=dict)
+
+    def body_pose(self, name: str) -> np.ndarray:
+        """``T_world_body`` ``(4, 4)`` of a body resolved in ``ids``."""
+        b = self.ids[name]
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[b].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[b]
+        return T
+
+
+class Policy(Protocol):
+    """Anything the runtime can ask for references every control tick.
+
+    ``act`` returns ``(T_ref, wrench_ref)``: the reference TCP pose ``(4, 4)`` in world and the
+    target wrench ``(6,)`` [N, N·m] in the TCP frame (the wrench the tool should feel). ``done``
+    turns true when the policy has finished (the runtime then lets physics settle and stops).
+    """
+
+    done: bool
+
+    def reset(self, physics: TaskPhysics) -> None: ...
+
+    def act(
+        self, t_s: float, physics: TaskPhysics, obs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class TaskConfig:
+    """Settings shared by every task.
+
+    Attributes:
+        duration_s: episode timeout [s] (simulated time).
+        settle_s: how long the runtime keeps simulating after the policy reports ``done`` [s]
+            (stage predicates such as "standing on its own" need the scene at rest).
+        obs_rate_hz: policy observation rate [Hz].
+        n_test_cases: how many fixed test cases the task defines.
+        test_seed: seed of the fixed test list.
+    """
+
+    duration_s: float = 10.0
+    settle_s: float = 0.5
+    obs_rate_hz: float = 10.0
+    n_test_cases: int = 20
+    test_seed: int = 20250101
+
+    def __post_init__(self):
+        for name in ("duration_s", "obs_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
+            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
+        if self.n_test_cases < 1:
+            raise ValueError(f"n_test_cases must be >= 1, got {self.n_test_cases}")
+
+
+class StageHistory:
+    """Per-stage flags latched while an episode runs (``reached[stage]``) plus free-form task
+    scratch values (``values``, e.g. the largest book angle seen)."""
+
+    def __init__(self, stages: tuple[str, ...]):
+        self.reached: dict[str, bool] = {s: False for s in stages}
+        self.values: dict[str, float] = {}
+
+    def latch(self, stage: str, ok: bool) -> None:
+        if ok:
+            self.reached[stage] = True
+
+    def peak(self, key: str, value: float) -> None:
+        v = self.values.get(key)
+        if v is None or value > v:
+            self.values[key] = float(value)
+
+
+class Task(ABC):
+    """Base class of every task (see the module docstring)."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    stages: ClassVar[tuple[str, ...]]
+    why_position_only_fails: ClassVar[str]
+    obs_fields: ClassVar[tuple[tuple[str, int], ...]]
+    """``(field name, width)`` in order; ``obs_dim`` is the sum."""
+    case_type: ClassVar[type[Case]] = Case
+    """The task's :class:`Case` subclass (``case_from_json`` rebuilds one from metadata)."""
+    camera: ClassVar[dict[str, Any]] = {}
+    """Free-camera settings for renders (see :class:`crdagger.sim.render.CameraSpec`)."""
+
+    def __init__(self, config: TaskConfig | None = None):
+        self.config = config or self.default_config()
+        self._test_cases: list[Case] | None = None
+
+    @classmethod
+    def default_config(cls) -> TaskConfig:
+        return TaskConfig()
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(w for _, w in self.obs_fields)
+
+    # -- cases -------------------------------------------------------------------------------
+    def test_cases(self, case_seed: int | None = None) -> list[Case]:
+        """The fixed, seeded evaluation list (cached); ``case_seed`` draws a fresh list of the
+        same length from the same test distribution."""
+        if case_seed is None:
+            if self._test_cases is None:
+                self._test_cases = self._make_test_cases(
+                    np.random.default_rng(self.config.test_seed)
+                )
+            return list(self._test_cases)
+        return self._make_test_cases(np.random.default_rng(case_seed))
+
+    def test_case(self, index: int) -> Case:
+        cases = self.test_cases()
+        if not (0 <= index < len(cases)):
+            raise IndexError(f"case index {index} out of range; valid: 0..{len(cases) - 1}")
+        return cases[index]
+
+    def case_from_json(self, d: dict[str, Any]) -> Case:
+        """Inverse of :meth:`Case.to_json` (lists back to tuples)."""
+        names = {f.name for f in dataclasses.fields(self.case_type)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown case fields for {self.name}: {unknown}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return self.case_type(**kw)
+
+    @abstractmethod
+    def _make_test_cases(self, rng: np.random.Generator) -> list[Case]: ...
+
+    @abstractmethod
+    def sample_training_case(self, rng: np.random.Generator) -> Case: ...
+
+    # -- physics -----------------------------------------------------------------------------
+    @abstractmethod
+    def scene_spec(self, case: Case) -> SceneSpec: ...
+
+    def make_physics(self, case: Case, servo: ServoConfig | None = None) -> TaskPhysics:
+        """Compile the case's scene (a few ms) and wrap it with the simulated robot."""
+        model = build_model(self.scene_spec(case))
+        robot = SimRobot(model, servo=servo)
+        physics = TaskPhysics(model=model, data=robot.data, robot=robot, case=case)
+        self._resolve_ids(physics)
+        return physics
+
+    @abstractmethod
+    def _resolve_ids(self, physics: TaskPhysics) -> None: ...
+
+    @abstractmethod
+    def reset(self, physics: TaskPhysics, rng: np.random.Generator) -> None:
+        """Put objects and the robot at the case's initial state and draw the per-episode
+        perception bias into ``physics.episode``."""
+
+    # -- observations --------------------------------------------------------------------------
+    @abstractmethod
+    def observe(self, physics: TaskPhysics, rng: np.random.Generator) -> np.ndarray:
+        """Noisy observation ``(obs_dim,)`` float (fields: ``obs_fields``)."""
+
+    @abstractmethod
+    def privileged(self, physics: TaskPhysics) -> dict[str, Any]:
+        """True state for the expert and the simulated human (never a policy input)."""
+
+    # -- stages --------------------------------------------------------------------------------
+    def new_history(self) -> StageHistory:
+        return StageHistory(self.stages)
+
+    @abstractmethod
+    def update_history(self, physics: TaskPhysics, history: StageHistory) -> None:
+        """Latch stage predicates from the current physics state (called at ~50 Hz)."""
+
+    @abstractmethod
+    def stage_results(self, physics: TaskPhysics, history: StageHistory) -> dict[str, bool]:
+        """Ordered ``{stage: reached}`` at the end of an episode; stage k requires stage k-1."""
+
+    def success(self, results: dict[str, bool]) -> bool:
+        return bool(results[self.stages[-1]])
+
+    @staticmethod
+    def _ordered(stages: tuple[str, ...], raw: dict[str, bool]) -> dict[str, bool]:
+        out, ok = {}, True
+        for s in stages:
+            ok = ok and bool(raw[s])
+            out[s] = ok
+        return out
+
+    # -- expert --------------------------------------------------------------------------------
+    @abstractmethod
+    def expert(
+        self,
+        case: Case,
+        rng: np.random.Generator,
+        source: EstimateSource = "privileged",
+        use_force: bool = True,
+    ) -> Policy:
+        """The scripted expert. ``source="observed", use_force=False`` is the *degraded expert*:
+        the same script fed the noisy observations (time-averaged) instead of privileged state
+        and without its force rules — a stand-in for a position-only policy."""
+
+    def camera_spec(self, physics: TaskPhysics) -> dict[str, Any]:
+        """Free-camera settings for renders of this physics (``camera`` by default)."""
+        return dict(self.camera)
+
+    def physics_health(self, physics: TaskPhysics) -> dict[str, float]:
+        """Sanity numbers: deepest contact penetration [m] and MuJoCo warning counts."""
+        d = physics.data
+        pen = 0.0
+        for i in range(d.ncon):
+            pen = max(pen, -float(d.contact[i].dist))
+        warnings = int(sum(int(w.number) for w in d.warning))
+        return {"max_penetration_m": pen, "warnings": float(warnings)}

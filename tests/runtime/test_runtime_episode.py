@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+
+from crdagger.runtime import EpisodeRecording, RuntimeConfig, run_episode
+from crdagger.runtime.collect import CollectConfig, collect
+from crdagger.sim.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def gear_run():
+    task = get_task("gear-insert")
+    case = task.test_case(1)
+    rec = run_episode(task, case, task.expert(case, np.random.default_rng(3)), seed=3)
+    return task, case, rec
+
+
+def test_streams_have_the_schema_shapes_and_rates(gear_run):
+    task, case, rec = gear_run
+    r = rec.streams["robot"]
+    n = len(r["t"])
+    assert n == round(rec.meta["sim_time_s"] / 0.002)
+    np.testing.assert_allclose(np.diff(r["t"]), 0.002)
+    for k in ("pose_meas", "pose_cmd", "pose_ref"):
+        assert r[k].shape == (n, 7)
+        np.testing.assert_allclose(np.linalg.norm(r[k][:, 3:], axis=1), 1.0, atol=1e-9)
+    for k in ("twist_meas", "wrench_wrist", "wrench_contact"):
+        assert r[k].shape == (n, 6)
+    assert rec.streams["human_wrench"]["wrench"].shape == (n, 6)
+    assert not rec.streams["human_wrench"]["wrench"].any()
+    o = rec.streams["obs"]
+    np.testing.assert_allclose(np.diff(o["t"]), 0.1)  # 10 Hz
+    assert o["obs"].shape == (len(o["t"]), task.obs_dim) and o["obs"].dtype == np.float32
+    assert rec.streams["buttons"]["t"].shape == (0,)
+    m = rec.meta
+    assert m["task"] == "gear-insert" and m["case_index"] == 1 and m["mode"] == "expert"
+    assert list(m["stage_results"]) == list(task.stages) and m["success"] is True
+    assert m["wall_time_s"] > 0
+
+
+def test_recording_converts_to_a_store_episode_and_round_trips_npz(gear_run, tmp_path):
+    task, case, rec = gear_run
+    ep = rec.to_episode(policy="expert")
+    assert ep.meta.task == "gear-insert" and ep.meta.success and ep.meta.case_index == 1
+    assert task.case_from_json(ep.meta.extra["case"]) == case
+    assert ep.obs_width == task.obs_dim
+    p = tmp_path / "ep.npz"
+    rec.save_npz(p)
+    back = EpisodeRecording.load_npz(p)
+    assert back.meta == rec.meta
+    np.testing.assert_array_equal(
+        back.streams["robot"]["pose_meas"], rec.streams["robot"]["pose_meas"]
+    )
+
+
+def test_open_loop_replay_reproduces_the_episode(gear_run):
+    from crdagger.sim import render
+
+    task, case, rec = gear_run
+    # Re-simulate from the recorded commands without rendering: the physics must match.
+    physics = task.make_physics(case)
+    task.reset(physics, np.random.default_rng(0))
+    from crdagger import geometry
+
+    T_cmd = geometry.pose7_to_matrix(rec.streams["robot"]["pose_cmd"])
+    for T in T_cmd:
+        physics.robot.command(T)
+        physics.robot.step()
+    final = geometry.matrix_to_pose7(physics.robot.tcp_pose())
+    np.testing.assert_allclose(final[:3], rec.streams["robot"]["pose_meas"][-1, :3], atol=1e-4)
+    assert render.CameraSpec(**task.camera_spec(physics)).distance > 0
+
+
+def test_runtime_config_is_validated():
+    with pytest.raises(ValueError):
+        RuntimeConfig(obs_rate_hz=0)
+    with pytest.raises(ValueError):
+        CollectConfig(policy="oracle")
+
+
+def test_collect_runs_training_cases_and_summarises():
+    task = get_task("gear-insert")
+    got = []
+    s = collect(task, CollectConfig(episodes=2, seed=5), on_episode=lambda i, r: got.append(r))
+    assert len(got) == 2 and all(r.meta["case"]["split"] == "train" for r in got)
+    k, n, lo, hi = s.rates()["fully_seated"]
+    assert n == 2 and k == 2 and 0 < lo < hi <= 1
+
+
+def test_expert_demos_vary_like_a_human_but_all_succeed():
+    task = get_task("gear-insert")
+    case = task.test_case(4)
+    recs = [
+        run_episode(task, case, task.expert(case, np.random.default_rng(s)), seed=s) for s in (0, 1)
+    ]
+    assert all(r.success for r in recs)
+    a, b = (r.streams["robot"]["pose_ref"] for r in recs)
+    assert len(a) != len(b) or np.abs(a - b).max() > 1e-3  # speed and path differ
+    # ...but both end centred on the axis (the precision point is hit exactly).
+    np.testing.assert_allclose(a[-1, :2], b[-1, :2], atol=1e-6)

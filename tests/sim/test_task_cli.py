@@ -1,0 +1,91 @@
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from crdagger.cli.main import app
+
+runner = CliRunner()
+
+
+def test_tasks_list_json():
+    r = runner.invoke(app, ["tasks", "list", "--json"])
+    assert r.exit_code == 0, r.output
+    rows = {d["name"]: d for d in json.loads(r.stdout)}
+    assert set(rows) == {"gear-insert", "book-flip"}
+    assert rows["book-flip"]["stages"] == ["inserted_under", "rotated_up", "standing"]
+    assert rows["gear-insert"]["test_cases"] == 20
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["tasks", "show", "peg", "--out", "{tmp}/a.png"], "valid tasks: gear-insert, book-flip"),
+        (["tasks", "show", "book-flip", "--case", "20", "--out", "{tmp}/a.png"], "valid: 0..19"),
+        (["tasks", "show", "book-flip", "--out", "{tmp}/missing/a.png"], "does not exist"),
+        (["tasks", "show", "book-flip", "--out", "{tmp}/a.txt"], ".png"),
+        (["collect", "--task", "peg", "--out", "{tmp}/s"], "valid tasks"),
+        (
+            ["collect", "--task", "book-flip", "--mode", "delta", "--out", "{tmp}/s"],
+            "valid: expert, degraded",
+        ),
+        (["tasks", "replay", "{tmp}/nostore", "--out", "{tmp}/c.gif"], "does not exist"),
+    ],
+)
+def test_clear_errors(tmp_path, args, message):
+    r = runner.invoke(app, [a.format(tmp=tmp_path) for a in args])
+    assert r.exit_code == 2
+    assert message in r.output.replace("\n", "")
+
+
+def test_show_collect_replay(tmp_path):
+    png = tmp_path / "scene.png"
+    r = runner.invoke(app, ["tasks", "show", "gear-insert", "--case", "3", "--out", str(png)])
+    if r.exit_code != 0 and "rendering failed" in r.output:
+        pytest.skip("no offscreen GL here")
+    assert r.exit_code == 0, r.output
+    assert png.stat().st_size > 1000
+    store = tmp_path / "gear"
+    r = runner.invoke(
+        app,
+        [
+            "collect",
+            "--mode",
+            "expert",
+            "--task",
+            "gear-insert",
+            "--episodes",
+            "1",
+            "--out",
+            str(store),
+            "--json",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["stages"]["fully_seated"]["success"] == 1 and d["episode_ids"] == [0]
+    r = runner.invoke(
+        app, ["tasks", "replay", str(store), "--episode", "5", "--out", str(tmp_path / "c.gif")]
+    )
+    assert r.exit_code == 2 and "valid: 0..0" in r.output
+    clip = tmp_path / "c.gif"
+    r = runner.invoke(
+        app,
+        [
+            "tasks",
+            "replay",
+            str(store),
+            "--episode",
+            "0",
+            "--out",
+            str(clip),
+            "--fps",
+            "5",
+            "--width",
+            "96",
+            "--height",
+            "72",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert clip.stat().st_size > 1000

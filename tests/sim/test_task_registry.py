@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from crdagger.sim.tasks import TASKS, get_task, task_names
+
+
+def test_registry_names_and_unknown_task_lists_choices():
+    assert task_names() == ["gear-insert", "book-flip"]
+    with pytest.raises(KeyError, match="valid tasks: gear-insert, book-flip"):
+        get_task("peg")
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_interface_is_complete(name):
+    t = get_task(name)
+    assert t.description and t.why_position_only_fails and len(t.stages) == 3
+    assert t.obs_dim == sum(w for _, w in t.obs_fields)
+    assert t.config.duration_s > 0
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_test_cases_are_fixed_and_fresh_ones_differ(name):
+    a, b = get_task(name).test_cases(), get_task(name).test_cases()
+    assert len(a) == 20 and a == b
+    assert [c.index for c in a] == list(range(20))
+    assert all(c.split == "test" for c in a)
+    fresh = get_task(name).test_cases(case_seed=7)
+    assert len(fresh) == 20 and fresh != a
+    assert fresh == get_task(name).test_cases(case_seed=7)
+    t = get_task(name)
+    with pytest.raises(IndexError, match="valid: 0..19"):
+        t.test_case(20)
+    # Metadata round trip: a case rebuilds from its JSON.
+    assert t.case_from_json(a[3].to_json()) == a[3]
+
+
+def test_gear_test_cases_are_the_papers_shift():
+    t = get_task("gear-insert")
+    cases = t.test_cases()
+    assert len({c.board_xy for c in cases}) == 5  # five base locations
+    assert all(c.elevation_m == pytest.approx(0.03) for c in cases)  # board elevated 3 cm
+    rng = np.random.default_rng(0)
+    train = [t.sample_training_case(rng) for _ in range(20)]
+    assert all(c.elevation_m == 0.0 and c.split == "train" for c in train)
+
+
+def test_book_test_families_hold_unseen_books_and_training_does_not():
+    from crdagger.sim.tasks.book_flip import BOOKS
+
+    t = get_task("book-flip")
+    cases = t.test_cases()
+    fams = {}
+    for c in cases:
+        fams.setdefault(c.family, []).append(c)
+    assert sorted(fams) == ["one-book-far", "one-book-near", "two-books-far", "two-books-near"]
+    assert all(len(v) == 5 for v in fams.values())
+    assert all(len(c.books) == (1 if c.family.startswith("one") else 2) for c in cases)
+    assert sum(not BOOKS[b].seen for c in fams["one-book-far"] for b in c.books) == 2
+    rng = np.random.default_rng(0)
+    train = [t.sample_training_case(rng) for _ in range(30)]
+    assert all(BOOKS[b].seen for c in train for b in c.books)
