@@ -142,8 +142,11 @@ class EpisodeRecording:
             policy=policy or m.get("policy", ""),
             stage_results=m["stage_results"],
             wall_time_s=m["wall_time_s"],
+            whole_episode_correction=m.get("whole_episode_correction"),
             extra={
-                k: m[k] for k in ("case", "sim_time_s", "fault", "health", "obs_fields") if k in m
+                k: m[k]
+                for k in ("case", "sim_time_s", "fault", "health", "obs_fields", "servo", "corrections")
+                if k in m
             },
         )
         return Episode(meta=meta, streams=self.streams)
@@ -214,6 +217,7 @@ def run_episode(
     btn_s: list[int] = []
     button = False
 
+    takeover = human is not None and getattr(human, "mode", "delta") == "takeover"
     data, model = physics.data, physics.model
     tcp = physics.robot._tcp
     max_pen = 0.0
@@ -231,12 +235,22 @@ def run_episode(
             k_obs += 1
         T_ref, w_ref = _references(policy, t, physics, obs)
         if human is not None:
+            if hasattr(human, "observe_reference"):
+                human.observe_reference(T_ref)
             wh, pressed = human.act(t, physics)
             robot.apply_human_wrench(wh)
             if pressed != button:
                 button = pressed
                 btn_t.append(t)
                 btn_s.append(int(pressed))
+                if takeover:
+                    # HG-DAgger as the paper implemented it: clear the policy's command buffer
+                    # and zero the stiffness while the button is held; resume on release.
+                    ctrl.set_jogging(pressed)
+                    if pressed and hasattr(policy, "clear_commands"):
+                        policy.clear_commands()
+                    elif not pressed and hasattr(policy, "resume"):
+                        policy.resume(t)
         w = robot.wrist_wrench()
         T_cmd = ctrl.step(T_ref, w, w_ref if w_ref is not None else zero6)
         # Record the state the policy saw with what it asked for and what was commanded.
@@ -280,7 +294,7 @@ def run_episode(
         T[:, 3, 3] = 1.0
         return geometry.matrix_to_pose7(T)
 
-    streams = {
+    streams: dict[str, dict[str, np.ndarray]] = {
         "robot": {
             "t": t_arr[:n].copy(),
             "pose_meas": pose7(p_meas, R_meas),
@@ -294,6 +308,8 @@ def run_episode(
         "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
         "buttons": {"t": np.asarray(btn_t, dtype=float), "state": np.asarray(btn_s, dtype=np.int8)},
     }
+    if hasattr(policy, "streams"):  # the policy stack records its base plans and residual outputs
+        streams.update(policy.streams())
     warnings = {
         str(mujoco.mjtWarning(i).name): int(data.warning[i].number)
         for i in range(len(data.warning))
@@ -318,6 +334,8 @@ def run_episode(
         "obs_fields": [list(f) for f in task.obs_fields],
         # Replay re-simulates from pose_cmd: it needs the servo model the episode ran with.
         "servo": {"latency_s": cfg.servo.latency_s, "lag_s": cfg.servo.lag_s},
+        "whole_episode_correction": bool(human is not None and getattr(human, "mode", "") == "whole-episode"),
+        "corrections": list(getattr(human, "corrections", [])) if human is not None else [],
     }
     del model
     return EpisodeRecording(streams=streams, meta=meta)

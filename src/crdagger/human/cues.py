@@ -1,0 +1,127 @@
+"""What the demonstrator knows about each task: when a failure is coming and what to do.
+
+Each cue reads privileged state (true poses) and the policy's current reference (what the
+human feels the robot trying to do through the handle). It never knows which method is
+running. The situations are the paper's failure modes (§5.2) as a person would see them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from crdagger.human.corrector import HumanConfig, Intent
+
+
+class GearCue:
+    """gear-insert: the gear is about to land (or already sits) off the axis.
+
+    Notices when the bore is within 12 mm above the axis tip and more than 0.25 mm off it
+    laterally. Intent: move over the axis — lifted 1 mm clear of the tip while still off by
+    more than the clearance (sliding on the rim against friction does not work), then down
+    onto it with a light push. Fixed once the gear is 2 mm down the axis, centred.
+    Corrections here are small (the paper's remark), so misread labels are easy to get.
+    """
+
+    human = HumanConfig(max_force_n=12.0)
+
+    def __init__(self, task):
+        from crdagger.sim.tasks.gear_insert import CLEARANCE
+
+        self.task = task
+        self._clearance = CLEARANCE
+
+    def reset(self, physics) -> None:
+        pass
+
+    def __call__(self, t_s: float, physics, T_ref: np.ndarray) -> Intent | None:
+        tip = self.task.axis_tip(physics)
+        T = physics.robot.tcp_pose()
+        e = tip[:2] - T[:2, 3]
+        e_xy = float(np.hypot(*e))
+        dz = float(T[2, 3] - tip[2])
+        if dz < -0.002 and e_xy <= self._clearance + 0.0002:
+            return Intent(fixed=True, reason="gear-misaligned")
+        if not (-0.003 <= dz <= 0.012) or (e_xy <= 0.00025 and dz > 0.0):
+            return None
+        target = T.copy()
+        target[:2, 3] = tip[:2]
+        if e_xy > self._clearance:
+            target[2, 3] = max(tip[2] + 0.001, min(T_ref[2, 3], T[2, 3]))
+            push = np.zeros(6)
+        else:
+            target[2, 3] = min(T_ref[2, 3], T[2, 3] - 0.002)
+            push = np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
+        target[:3, :3] = T_ref[:3, :3]
+        return Intent(T_target=target, push_world=push, reason="gear-misaligned")
+
+
+class BookCue:
+    """book-flip: the paper's two failure modes.
+
+    1. *Inserting too high*: while the fork tip approaches the bottom book's near edge (within
+       4 cm, not yet under it) and is more than 1.5 mm above the height that slides it under
+       the bevel, the human lowers it (and draws it back a little if it already hit the side).
+       Fixed once the tip is 1 cm under the book.
+    2. *Retracting too early*: once the fork is up (pitched past 75°) and a book is still below
+       its tipping angle, the human pushes the books toward the wall (harder: up to 20 N) and
+       holds the fork there until every book is past tipping, then lets the policy retract.
+    """
+
+    human = HumanConfig(max_force_n=20.0)
+
+    def __init__(self, task):
+        from crdagger.sim.tasks import book_flip as bf
+
+        self.task = task
+        self._bf = bf
+
+    def reset(self, physics) -> None:
+        pass
+
+    def __call__(self, t_s: float, physics, T_ref: np.ndarray) -> Intent | None:
+        bf = self._bf
+        task = self.task
+        T = physics.robot.tcp_pose()
+        tip = T[:3, 3]
+        specs = physics.case.specs
+        pitch_up = -math.atan2(T[0, 2], T[0, 0])
+        if pitch_up < math.radians(30.0):
+            E = task.edge_pose(physics, 0)
+            x_e, z_e = E[0, 3], E[2, 3]
+            h2 = bf.FORK_THICKNESS / 2
+            z_ok = z_e + h2 * math.cos(bf.NOSE_DOWN) + 0.0005
+            if tip[0] > x_e + 0.01 and tip[2] < z_e + 0.003:
+                return Intent(fixed=True, reason="insert-too-high")
+            if not (x_e - 0.04 <= tip[0] <= x_e + 0.01) or abs(tip[1] - E[1, 3]) > 0.05:
+                return None
+            if tip[2] - z_ok <= 0.0015:
+                return None
+            target = T.copy()
+            target[2, 3] = z_ok - 0.0005
+            target[0, 3] = min(T_ref[0, 3], x_e - 0.004) if tip[0] > x_e - 0.002 else T_ref[0, 3]
+            target[:3, :3] = T_ref[:3, :3]
+            return Intent(T_target=target, reason="insert-too-high")
+        if pitch_up < math.radians(75.0):
+            return None
+        margins = [
+            task.book_angle(task.book_pose(physics, k)) - b.tipping_angle_rad
+            for k, b in enumerate(specs)
+        ]
+        if min(margins) > math.radians(1.5):
+            return Intent(fixed=True, reason="retract-too-early")
+        target = T.copy()
+        target[0, 3] = T[0, 3] + 0.01
+        return Intent(T_target=target, push_world=np.array([12.0, 0, 0, 0, 0, 0]), reason="retract-too-early")
+
+
+CUES = {"gear-insert": GearCue, "book-flip": BookCue}
+
+
+def cue_for(task):
+    """The cue for a task instance (``KeyError`` listing the known ones)."""
+    try:
+        return CUES[task.name](task)
+    except KeyError:
+        raise KeyError(f"no simulated-human cue for task {task.name!r}; known: {', '.join(CUES)}") from None

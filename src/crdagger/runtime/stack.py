@@ -1,0 +1,229 @@
+"""The three-rate policy stack (paper Appendix "Controller Architecture"):
+
+- the **base policy** re-plans at ~1 Hz: 32 poses 100 ms apart from the latest observation
+  history, of which the first ``n_action_steps`` (12) are executed before the next plan; a
+  :class:`~crdagger.control.TimedPoseBuffer` interpolates them into a reference every tick;
+- the **residual** runs at 50 Hz: it predicts 5 frames 20 ms apart of (delta pose, target
+  wrench), applied on top of the base pose at the matching time;
+- the **admittance controller** (in :func:`crdagger.runtime.episode.run_episode`) runs at
+  500 Hz on the combined pose and target wrench.
+
+Timing of the residual. Its labels are ``Δ(t) = inv(T_ref[t - L]) @ T_meas[t]`` (paper eq. 3,
+L the look-ahead the data was decomposed with): the pose the robot *reached* at t relative to
+what was commanded L earlier. So to make the robot reach ``T_base · Δ`` at time t + L, the
+stack commands, at tick t, the residual frame for time t + L. The stack also records each base
+plan (``base_commands``) and residual output (``residual``) for the episode store, so the next
+DAgger round can label corrections against the base policy alone.
+
+Policies see only what a real robot has: observations, the measured TCP pose and the contact
+wrench from the two force sensors — never privileged state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from crdagger import geometry
+from crdagger.control import TimedPoseBuffer
+
+
+@dataclass
+class StackRates:
+    """Rates of the two policy loops; validated against the 500 Hz control period."""
+
+    control_dt_s: float = 0.002
+    residual_hz: float = 50.0
+    wrench_stride: int = 4
+    """The residual's force window takes every ``wrench_stride``-th 500 Hz sample (~250 ms
+    over 32 samples, as the authors)."""
+
+    def __post_init__(self):
+        ratio = 1.0 / (self.residual_hz * self.control_dt_s)
+        if self.residual_hz <= 0 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"residual rate {self.residual_hz} Hz must divide the control rate "
+                f"{1 / self.control_dt_s:g} Hz into a whole number of ticks"
+            )
+        if self.wrench_stride < 1:
+            raise ValueError(f"wrench_stride must be >= 1, got {self.wrench_stride}")
+
+    @property
+    def residual_every(self) -> int:
+        return int(round(1.0 / (self.residual_hz * self.control_dt_s)))
+
+
+class ResidualModel(Protocol):
+    """What the stack needs from a residual: numpy in, numpy out (see
+    :class:`crdagger.policies.residual_runner.ResidualRunner`)."""
+
+    horizon: int
+    frame_dt_s: float
+    lookahead_s: float
+    pose_history: int
+    pose_history_stride: int
+    force_window: int
+    use_force: bool
+
+    def predict(
+        self, embedding: np.ndarray, poses9: np.ndarray, wrench: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """-> (deltas (H, 4, 4), wrenches (H, 6))."""
+        ...
+
+
+class PolicyStack:
+    """A :class:`~crdagger.sim.tasks.base.Policy` made of a base policy (and a residual).
+
+    ``base`` is a :class:`~crdagger.policies.base.BasePolicy`; ``residual`` optional.
+    Counters ``n_base_calls`` / ``n_residual_calls`` let tests check the realised rates.
+    """
+
+    def __init__(
+        self,
+        base,
+        residual: ResidualModel | None = None,
+        rates: StackRates | None = None,
+        seed: int = 0,
+    ):
+        self.base = base
+        self.residual = residual
+        self.rates = rates or StackRates()
+        self.seed = seed
+        self.done = False
+        self.paused = False
+        self._tick = 0
+
+    # -- Policy protocol -------------------------------------------------------------------
+    def reset(self, physics) -> None:
+        self.base.reset(self.seed)
+        self.done = False
+        self.paused = False
+        self._tick = 0
+        self._buffer = TimedPoseBuffer(capacity=4096)
+        self._next_plan_t = 0.0
+        self._hist: np.ndarray | None = None
+        self._t_obs = -1.0
+        self._obs_seen: np.ndarray | None = None
+        self.n_base_calls = 0
+        self.n_residual_calls = 0
+        self.base_log: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.residual_log: list[tuple[float, np.ndarray]] = []
+        r = self.residual
+        if r is not None:
+            self._emb = None
+            n_w = r.force_window * self.rates.wrench_stride
+            self._wrench_ring = np.zeros((n_w, 6))
+            n_p = (r.pose_history - 1) * r.pose_history_stride + 1
+            self._pose_ring = np.zeros((n_p, 4, 4))
+            self._pose_ring[:] = physics.robot.tcp_pose()
+            self._res_t = -np.inf
+            self._res_delta = np.broadcast_to(np.eye(4), (r.horizon, 4, 4)).copy()
+            self._res_wrench = np.zeros((r.horizon, 6))
+        self._w_ref = np.zeros(6)
+
+    def clear_commands(self) -> None:
+        """Take-over: drop the buffered plan; the base re-plans when the human lets go."""
+        self._buffer.clear()
+        self.paused = True
+
+    def resume(self, t_s: float) -> None:
+        self.paused = False
+        self._next_plan_t = t_s
+
+    def act(self, t_s: float, physics, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        robot = physics.robot
+        if self._obs_seen is None or obs is not self._obs_seen:
+            # A new observation (the runtime passes the same array between 10 Hz frames).
+            self._obs_seen = obs
+            self._hist = self.base.observe(obs)
+            self._t_obs = t_s
+            if self.residual is not None:
+                self._emb = self.base.encode(self._hist)
+        if not self.paused and (t_s >= self._next_plan_t - 1e-9 or len(self._buffer) == 0):
+            poses = self.base.act(self._hist)
+            times = self._t_obs + self.base.action_offsets_s
+            if len(self._buffer) == 0:  # first plan (or after take-over): start from here
+                self._buffer.append(
+                    t_s - 1e-6, robot.tcp_pose() if self.n_base_calls == 0 else poses[0]
+                )
+            self._buffer.replace_from(times, poses)
+            self._next_plan_t = self._t_obs + self.base.n_action_steps * self.base.action_dt_s
+            self.n_base_calls += 1
+            self.base_log.append((t_s, times, poses))
+        T_base = self._buffer.at(t_s) if len(self._buffer) else robot.tcp_pose()
+        r = self.residual
+        if r is None:
+            self._tick += 1
+            return T_base, None
+        k = self._tick
+        if k % self.rates.wrench_stride == 0:
+            self._wrench_ring[:-1] = self._wrench_ring[1:]
+            self._wrench_ring[-1] = robot.contact_wrench()
+        if k % self.rates.residual_every == 0:
+            self._pose_ring[:-1] = self._pose_ring[1:]
+            self._pose_ring[-1] = robot.tcp_pose()
+            self._query(t_s, T_base)
+        self._tick += 1
+        # The frame for t + L (see the module docstring), linearly between frames.
+        j = (t_s + r.lookahead_s - self._res_t) / r.frame_dt_s - 1.0
+        j = min(max(j, 0.0), r.horizon - 1.0)
+        i0 = int(j)
+        i1 = min(i0 + 1, r.horizon - 1)
+        a = j - i0
+        D = (
+            self._res_delta[i0]
+            if a == 0.0 or i0 == i1
+            else _blend(self._res_delta[i0], self._res_delta[i1], a)
+        )
+        self._w_ref[:] = (1 - a) * self._res_wrench[i0] + a * self._res_wrench[i1]
+        return T_base @ D, self._w_ref
+
+    def _query(self, t_s: float, T_base: np.ndarray) -> None:
+        r = self.residual
+        T_inv = geometry.invert(T_base)
+        idx = np.arange(r.pose_history) * r.pose_history_stride
+        poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
+        wrench = (
+            self._wrench_ring[:: self.rates.wrench_stride][-r.force_window :]
+            if r.use_force
+            else None
+        )
+        self._res_delta, self._res_wrench = r.predict(self._emb, poses9, wrench)
+        self._res_t = t_s
+        self.n_residual_calls += 1
+        self.residual_log.append(
+            (
+                t_s,
+                np.concatenate(
+                    [geometry.matrix_to_pose9(self._res_delta), self._res_wrench], axis=1
+                ),
+            )
+        )
+
+    def streams(self) -> dict[str, dict[str, np.ndarray]]:
+        """``base_commands`` and ``residual`` streams for the episode store."""
+        out: dict[str, Any] = {}
+        if self.base_log:
+            out["base_commands"] = {
+                "t": np.array([b[0] for b in self.base_log]),
+                "pose_t": np.stack([b[1] for b in self.base_log]),
+                "poses": np.stack([geometry.matrix_to_pose7(b[2]) for b in self.base_log]),
+            }
+        if self.residual_log:
+            out["residual"] = {
+                "t": np.array([r[0] for r in self.residual_log]),
+                "action": np.stack([r[1] for r in self.residual_log]).astype(np.float32),
+            }
+        return out
+
+
+def _blend(A: np.ndarray, B: np.ndarray, a: float) -> np.ndarray:
+    from crdagger.control.so3 import exp_so3, log_so3
+
+    out = np.eye(4)
+    out[:3, 3] = (1 - a) * A[:3, 3] + a * B[:3, 3]
+    out[:3, :3] = A[:3, :3] @ exp_so3(a * log_so3(A[:3, :3].T @ B[:3, :3]))
+    return out
