@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import collect, control, data, decompose, tasks
+from crdagger.cli import collect, control, data, decompose, runs, tasks
 
 app = typer.Typer(
     name="crdagger",
@@ -22,6 +22,8 @@ app.add_typer(data.app, name="data")
 app.command("decompose")(decompose.decompose)
 app.add_typer(tasks.app, name="tasks")
 app.command("collect")(collect.collect)
+app.add_typer(runs.app, name="runs")
+app.command("ui")(runs.ui)
 
 
 def main() -> None:

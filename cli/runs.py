@@ -1,0 +1,255 @@
+"""``crdagger runs ...`` and ``crdagger ui``: the MLflow runs every step logged.
+
+The store is ``MLFLOW_TRACKING_URI`` if set, else ``data/mlflow.db``. Runs kept on disk while the
+store was unavailable (``data/pending-runs/``) are logged with ``crdagger runs sync``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+
+from crdagger.cli.common import console, err_console, fail, print_json
+
+app = typer.Typer(
+    help="Tracked runs: list, show, compare, sync pending runs.", no_args_is_help=True
+)
+
+Json = Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")]
+
+# Metrics shown first in the list's summary column (the paper's headline numbers).
+_KEY_METRICS = ("success_rate", "success", "loss", "val_loss")
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "-" if v is None else str(v)
+
+
+def _key_values(metrics: dict[str, float], n: int = 3) -> str:
+    keys = sorted(metrics, key=lambda k: (not any(k.startswith(m) for m in _KEY_METRICS), k))
+    return "  ".join(f"{k}={_fmt(metrics[k])}" for k in keys[:n])
+
+
+@app.command("list")
+def list_cmd(
+    experiment: Annotated[
+        str | None, typer.Option(help="Only this experiment (default: all).")
+    ] = None,
+    limit: Annotated[int, typer.Option(min=1, help="Newest N runs.")] = 20,
+    json: Json = False,
+) -> None:
+    """Newest runs first: name, id, experiment, status, start time, step, key metrics."""
+    from rich.table import Table
+
+    from crdagger.tracking import TrackingError, default_tracking_uri
+    from crdagger.tracking.query import FIRST_STEP_HINT, list_runs, pending
+
+    try:
+        runs = list_runs(experiment=experiment, limit=limit)
+    except TrackingError as e:
+        fail(str(e))
+    waiting = pending()
+    if json:
+        print_json({"tracking_uri": default_tracking_uri(), "runs": runs, "pending": waiting})
+        return
+    if not runs:
+        console.print(f"no runs yet in {default_tracking_uri()}: {FIRST_STEP_HINT}")
+    else:
+        table = Table(title=f"runs in {default_tracking_uri()}")
+        table.add_column("name")
+        table.add_column("run id", no_wrap=True)
+        for col in ("experiment", "status", "started (UTC)", "step", "key metrics"):
+            table.add_column(col)
+        colour = {"FINISHED": "green", "FAILED": "red", "RUNNING": "yellow", "KILLED": "red"}
+        for r in runs:
+            st = r["status"]
+            table.add_row(
+                r["name"] or "-",
+                r["run_id"],
+                r["experiment"],
+                f"[{colour.get(st, 'white')}]{st}[/]",
+                (r["start_time"] or "-").replace("+00:00", "").replace("T", " "),
+                r["step"] or "-",
+                _key_values(r["metrics"]),
+            )
+        console.print(table)
+    if waiting:
+        err_console.print(
+            f"[yellow]{len(waiting)} pending run(s)[/] kept on disk while the store was "
+            "unavailable: run `crdagger runs sync` to log them"
+        )
+
+
+@app.command("show")
+def show_cmd(
+    run: Annotated[str, typer.Argument(help="Run id (or unique run name).")],
+    json: Json = False,
+) -> None:
+    """Params, metrics, tags, artifacts and lineage (parent, children, datasets, model)."""
+    from rich.table import Table
+
+    from crdagger.tracking import TrackingError
+    from crdagger.tracking.query import show_run
+
+    try:
+        d = show_run(run)
+    except TrackingError as e:
+        fail(str(e))
+    if json:
+        print_json(d)
+        return
+    console.print(
+        f"[bold]{d['name']}[/]  {d['run_id']}  experiment [cyan]{d['experiment']}[/]  "
+        f"{d['status']}  started {d['start_time']}  ({_fmt(d['duration_s'])} s)"
+    )
+    if d["tags"].get("crdagger.error"):
+        console.print(f"[red]error:[/] {d['tags']['crdagger.error']}")
+    for title, items in (("params", d["params"]), ("metrics", d["metrics"])):
+        table = Table(title=title)
+        table.add_column("key")
+        table.add_column("value", justify="right" if title == "metrics" else "left")
+        for k in sorted(items):
+            table.add_row(k, _fmt(items[k]))
+        console.print(table if items else f"{title}: none")
+    tags = {k: v for k, v in d["tags"].items() if k.startswith("crdagger.")}
+    if tags:
+        console.print("tags: " + "  ".join(f"{k}={v}" for k, v in sorted(tags.items())))
+    arts = d["artifacts"]
+    console.print(
+        f"artifacts ({d['artifact_uri']}): "
+        + (", ".join(a["path"] for a in arts) if arts else d.get("artifacts_error", "none"))
+    )
+    lin = d["lineage"]
+    if lin["parent"]:
+        console.print(f"parent: {lin['parent']['name']} ({lin['parent']['run_id']})")
+    if lin["children"]:
+        console.print(
+            "children: " + ", ".join(f"{c['name']} [{c['status']}]" for c in lin["children"])
+        )
+    for ds in lin["datasets"]:
+        by = ds["produced_by"]
+        console.print(
+            f"dataset ({ds['context']}): {ds['name']} {ds['source']} digest {ds['digest']}"
+            + (f" <- run {by['name']} ({by['run_id']})" if by else "")
+        )
+    m = lin["model"]
+    if m["input"]:
+        console.print(
+            f"model in: {m['input']}" + (f" <- run {m['input_run']}" if m["input_run"] else "")
+        )
+    if m["output"]:
+        used = ", ".join(u["name"] for u in lin["model_used_by"])
+        console.print(f"model out: {m['output']}" + (f" -> used by {used}" if used else ""))
+
+
+@app.command("compare")
+def compare_cmd(
+    runs: Annotated[list[str], typer.Argument(help="Run ids (or unique names), two or more.")],
+    metric: Annotated[
+        list[str] | None, typer.Option(help="Only these metrics (repeatable; default: all).")
+    ] = None,
+    json: Json = False,
+) -> None:
+    """Runs side by side: the params that differ, then metrics."""
+    from crdagger.tracking import TrackingError
+    from crdagger.tracking.query import compare_runs
+
+    try:
+        df, payload = compare_runs(runs, metrics=metric)
+    except TrackingError as e:
+        fail(str(e))
+    if json:
+        print_json(payload)
+        return
+    from rich.table import Table
+
+    table = Table(title=f"{len(runs)} runs")
+    table.add_column("")
+    for c in df.columns:
+        table.add_column(str(c), justify="right")
+    for key, row in df.iterrows():
+        table.add_row(str(key), *(_fmt(v) for v in row.tolist()))
+    console.print(table)
+    if payload["same_params"]:
+        console.print(f"{len(payload['same_params'])} params identical across these runs")
+
+
+@app.command("sync")
+def sync_cmd(json: Json = False) -> None:
+    """Log the runs kept in data/pending-runs/ to the (now reachable) store, then delete them."""
+    from crdagger.tracking import TrackingError, default_tracking_uri
+    from crdagger.tracking.query import sync
+
+    try:
+        rows = sync()
+    except TrackingError as e:
+        fail(f"{e}. The pending runs stay in data/pending-runs/; nothing was deleted.")
+    if json:
+        print_json({"tracking_uri": default_tracking_uri(), "records": rows})
+    elif not rows:
+        console.print("no pending runs: nothing to sync")
+    else:
+        for r in rows:
+            colour = {"logged": "green", "already-logged": "green", "skipped": "yellow"}.get(
+                r["status"], "red"
+            )
+            console.print(
+                f"[{colour}]{r['status']}[/] {r['experiment']}/{r['name']} -> {r['run_id'] or '-'}"
+                + (f"  ({r['note']})" if r["note"] else "")
+            )
+    if any(r["status"] == "failed" for r in rows):
+        raise typer.Exit(1)
+
+
+@app.command("pending")
+def pending_cmd(json: Json = False) -> None:
+    """Runs kept on disk while the store was unavailable (log them with `runs sync`)."""
+    from crdagger.tracking.query import pending
+
+    rows = pending()
+    if json:
+        print_json(rows)
+        return
+    if not rows:
+        console.print("no pending runs")
+    for r in rows:
+        console.print(
+            f"{r['created']}  {r['experiment']}/{r['name']}  {r['status']}  {r['metrics']} metrics"
+            f"  {r['artifacts']} artifacts  ({r['reason']})  {r['path']}"
+        )
+
+
+def ui(
+    port: Annotated[int, typer.Option(help="Port on 127.0.0.1.")] = 5000,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the command that would run, and exit.")
+    ] = False,
+    json: Json = False,
+) -> None:
+    """Start the MLflow UI on 127.0.0.1 for the workspace's store (Ctrl-C stops it)."""
+    import shlex
+    import subprocess
+
+    from crdagger.tracking import TrackingError
+    from crdagger.tracking.query import ui_command, ui_env
+
+    try:
+        cmd = ui_command(port)
+    except (TrackingError, ValueError) as e:
+        fail(str(e))
+    url = f"http://127.0.0.1:{port}"
+    if dry_run:
+        if json:
+            print_json({"command": cmd, "url": url})
+        else:
+            typer.echo(shlex.join(cmd))  # plain, unwrapped: copy-pastable
+        return
+    err_console.print(f"MLflow UI at [bold]{url}[/] (Ctrl-C stops it)")
+    try:
+        rc = subprocess.call(cmd, env=ui_env())
+    except KeyboardInterrupt:
+        rc = 0
+    raise typer.Exit(rc)
