@@ -1,5 +1,4 @@
-"""``crdagger collect``: run the scripted expert (or the degraded expert) and write an episode
-store; prints the stage-wise success."""
+"""``crdagger collect``: demos, rollouts and correction data into an episode store."""
 
 from __future__ import annotations
 
@@ -10,113 +9,121 @@ import typer
 
 from crdagger.cli.common import console, fail, print_json
 
-MODES = ("expert", "degraded")
+MODES = ("expert", "none", "delta", "takeover", "offline")
+KIND = {"expert": "demos", "none": "rollouts", "delta": "corrections", "takeover": "corrections", "offline": "corrections"}
+
+
+def resolve_policy(task: str, policy: str | None) -> str:
+    """``--policy`` default: the latest base model of the task; a missing one names the step."""
+    from crdagger import workspace
+
+    if policy is None or policy == "latest":
+        try:
+            return str(workspace.latest_model(task, "base"))
+        except workspace.MissingStepError as e:
+            fail(f"{e} (or pass --policy degraded-expert to correct the scripted stand-in)")
+    return policy
 
 
 def collect(
-    task: Annotated[str, typer.Option("--task", help="Task name (see `crdagger tasks list`).")],
-    out: Annotated[Path, typer.Option("--out", help="Episode store to create or append to.")],
-    mode: Annotated[
-        str,
-        typer.Option(
-            "--mode",
-            help="expert (privileged, force-aware) or degraded (noisy observations, no force).",
-        ),
-    ] = "expert",
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Number of episodes.")] = 10,
-    seed: Annotated[
-        int, typer.Option("--seed", help="Seed of cases, expert variation and noise.")
-    ] = 0,
-    cases: Annotated[
-        str,
-        typer.Option("--cases", help="train (fresh training cases) or test (the fixed test list)."),
-    ] = "train",
-    case_seed: Annotated[
-        int | None,
-        typer.Option(
-            "--case-seed", help="With --cases test: draw a fresh test list with this seed."
-        ),
-    ] = None,
-    json: Annotated[
-        bool, typer.Option("--json", help="Print machine-readable output only.")
-    ] = False,
+    mode: Annotated[str, typer.Option("--mode", help="delta (on-policy delta corrections, the paper's), takeover (HG-DAgger), offline (observe-then-collect), none (plain rollouts), expert (demos).")] = "delta",
+    task: Annotated[str | None, typer.Option("--task", help="Task name (default: the workspace's; see `crdagger tasks list`).")] = None,
+    policy: Annotated[str | None, typer.Option("--policy", help="Policy under correction: a base checkpoint dir, degraded-expert, or 'latest' (default: latest base model).")] = None,
+    residual: Annotated[str | None, typer.Option("--residual", help="Residual checkpoint on top of the base (later DAgger rounds).")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", help="Number of episodes to store.")] = 10,
+    whole_episode: Annotated[int, typer.Option("--whole-episode", help="With delta: this many episodes are corrected throughout (button held).")] = 0,
+    out: Annotated[Path | None, typer.Option("--out", help="Episode store to create or append to (default: a new store under data/stores/<task>/).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of cases, policy variation, noise and the human.")] = 0,
+    cases: Annotated[str, typer.Option("--cases", help="train (fresh training cases) or test (the fixed test list).")] = "train",
+    case_seed: Annotated[int | None, typer.Option("--case-seed", help="With --cases test: a fresh test list drawn with this seed.")] = None,
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
+    json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
 ) -> None:
-    """Collect episodes of a scripted policy into an episode store."""
+    """Collect episodes (demos, rollouts or corrections) into an episode store."""
+    from crdagger import workspace
     from crdagger.sim.tasks import get_task
 
     if mode not in MODES:
-        fail(
-            f"unknown mode {mode!r}; valid: {', '.join(MODES)} (correction modes arrive with the simulated human)"
-        )
+        fail(f"unknown mode {mode!r}; valid: {', '.join(MODES)}")
     if cases not in ("train", "test"):
         fail(f"unknown --cases {cases!r}; valid: train, test")
+    if episodes < 1:
+        fail(f"--episodes must be >= 1, got {episodes}")
+    task = task or workspace.default_task()
     try:
         t = get_task(task)
     except KeyError as e:
         fail(str(e.args[0]))
+    pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
+    out = out or workspace.new_store_path(t.name, KIND[mode])
+    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json)
+    if json:
+        print_json(payload)
+        return
+    from rich.table import Table
+
+    table = Table(title=f"{t.name}: {mode} with {payload['policy']} — stage-wise success ({cases} cases)")
+    for col in ("stage", "success", "rate", "95% CI (Wilson)"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    for s, (k, n, lo, hi) in summary.rates().items():
+        table.add_row(s, f"{k}/{n}", f"{k / n:.0%}", f"{lo:.0%}–{hi:.0%}")
+    console.print(table)
+    extra = f", {sum(summary.corrections)} corrections" if mode in ("delta", "takeover") else ""
+    if mode == "offline":
+        extra = f", {summary.failures_found} failures in {summary.rollouts_observed} observed rollouts"
+    console.print(f"{len(ids)} episodes in {summary.wall_s:.1f} s{extra} → {out}")
+
+
+def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from crdagger.data.errors import StoreError
     from crdagger.data.store import EpisodeStore
     from crdagger.runtime.collect import CollectConfig
     from crdagger.runtime.collect import collect as run
+    from crdagger.tracking import get_tracker
 
+    try:
+        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode)
+    except ValueError as e:
+        fail(str(e))
     try:
         store = EpisodeStore.create(out, t.name, exist_ok=True)
         writer = store.writer()
     except (StoreError, OSError) as e:
         fail(f"cannot write store {out}: {e}")
-    cfg = CollectConfig(policy=mode, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed)  # type: ignore[arg-type]
     ids: list[int] = []
-    with (
-        writer,
-        Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=json,
-            transient=False,
-        ) as progress,
-    ):
-        bar = progress.add_task(f"{t.name} {mode}", total=episodes)
+    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cases, "case_seed": case_seed, "seed": seed}
+    tracker = get_tracker(no_track=no_track)
+    with tracker.run(f"collect-{mode}-{t.name}", "collect", params=params, tags={"crdagger.step": "collect", "crdagger.task": t.name}) as mlrun:
+        if pol not in ("expert", "degraded-expert"):
+            mlrun.use_model(pol)
+        with writer, Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, disable=json) as progress:
+            bar = progress.add_task(f"{t.name} {mode}", total=episodes)
+            n_ok = n_corr = 0
 
-        n_ok = 0
+            def on_episode(i, rec):
+                nonlocal n_ok, n_corr
+                ids.append(writer.append(rec.to_episode()))
+                n_ok += rec.success
+                n_corr += len(rec.meta.get("corrections", []))
+                desc = f"{t.name} {mode}: {n_ok}/{i + 1} succeeded"
+                if mode in ("delta", "takeover"):
+                    desc += f", {n_corr / (i + 1):.1f} corrections/episode"
+                progress.update(bar, advance=1, description=desc)
+                mlrun.log_metrics({"success": float(rec.success), "corrections": float(len(rec.meta.get("corrections", [])))}, step=i)
 
-        def on_episode(i, rec):
-            nonlocal n_ok
-            ids.append(writer.append(rec.to_episode()))
-            n_ok += rec.success
-            progress.update(
-                bar, advance=1, description=f"{t.name} {mode}: {n_ok}/{i + 1} succeeded"
-            )
-
-        summary = run(t, cfg, on_episode=on_episode)
-    rates = summary.rates()
+            try:
+                summary = run(t, cfg, on_episode=on_episode)
+            except (RuntimeError, ValueError) as e:
+                fail(str(e))
+        rates = summary.rates()
+        mlrun.log_metrics({f"rate.{s}": k / n for s, (k, n, _, _) in rates.items()})
+        mlrun.log_output("dataset", str(out), digest=EpisodeStore.open(out).digest())
     payload = {
-        "task": t.name,
-        "mode": mode,
-        "episodes": episodes,
-        "store": str(out),
-        "episode_ids": ids,
-        "wall_s": summary.wall_s,
-        "stages": {
-            s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]}
-            for s, (k, n, lo, hi) in rates.items()
-        },
+        "task": t.name, "mode": mode, "policy": cfg.spec.label, "episodes": len(ids), "store": str(out),
+        "episode_ids": ids, "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,
+        "rollouts_observed": summary.rollouts_observed, "failures_found": summary.failures_found,
+        "stages": {s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]} for s, (k, n, lo, hi) in rates.items()},
     }
-    if json:
-        print_json(payload)
-        return
-    from rich.table import Table
-
-    table = Table(title=f"{t.name}: {mode} stage-wise success ({cases} cases)")
-    for col in ("stage", "success", "rate", "95% CI (Wilson)"):
-        table.add_column(col, justify="left" if col == "stage" else "right")
-    for s, (k, n, lo, hi) in rates.items():
-        table.add_row(s, f"{k}/{n}", f"{k / n:.0%}", f"{lo:.0%}–{hi:.0%}")
-    console.print(table)
-    console.print(
-        f"{episodes} episodes in {summary.wall_s:.1f} s → {out} (episodes {ids[0]}..{ids[-1]})"
-    )
+    return summary, ids, payload

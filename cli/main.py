@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import collect, control, data, decompose, runs, tasks
+from crdagger.cli import collect, control, data, decompose, evaluate, report, runs, tasks
 
 app = typer.Typer(
     name="crdagger",
@@ -20,9 +20,11 @@ app = typer.Typer(
 app.add_typer(control.app, name="control")
 app.add_typer(data.app, name="data")
 app.command("decompose")(decompose.decompose)
+app.command("eval")(evaluate.eval_command)
 app.add_typer(tasks.app, name="tasks")
 app.command("collect")(collect.collect)
 app.add_typer(runs.app, name="runs")
+app.add_typer(report.app, name="report")
 app.command("ui")(runs.ui)
 
 

@@ -83,6 +83,11 @@ def how_to_make(kind: str, task: str) -> str:
     return _HOW_TO_MAKE.get(kind, f"crdagger train --method {kind} --task {task}").format(task=task)
 
 
+def stores(task: str, kind: str) -> list[Path]:
+    """Every store of ``kind`` for ``task``, oldest first."""
+    return [p for _, _, p in _entries("stores", task, kind)]
+
+
 def latest_store(task: str, kind: str) -> Path:
     """The newest store of ``kind`` for ``task``; :class:`MissingStepError` if none."""
     found = _entries("stores", task, kind)

@@ -320,6 +320,20 @@ class EpisodeStore:
     def episode_dir(self, i: int) -> Path:
         return self.path / EPISODES_DIR / episode_name(i)
 
+    def digest(self, episodes: Sequence[int] | None = None) -> str:
+        """``"sha256:..."`` over the store's identity and each episode's metadata document
+        (meta + row counts): it changes when an episode is added, removed or rewritten, and
+        reads no array data. The one identity lineage uses (MLflow datasets, checkpoints)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        h.update(json.dumps({k: self._attrs.get(k) for k in ("task", "created_utc", "obs_width")}, sort_keys=True).encode())
+        for i in self.episode_ids if episodes is None else episodes:
+            h.update(str(i).encode())
+            f = self.episode_dir(i) / "zarr.json"
+            h.update(f.read_bytes() if f.is_file() else b"")
+        return "sha256:" + h.hexdigest()
+
     # ---------------------------------------------------------------- per-episode metadata
 
     def _episode_attrs_of(self, i: int) -> dict[str, Any]:

@@ -67,6 +67,11 @@ class HumanConfig:
     integral_gain_per_s: float = 4.0
     """People keep pushing harder while the tool has not gone where they want (integral
     action): the spring force grows by ``stiffness * gain * ∫error dt`` until the cap."""
+    damping_n_s_per_m: float = 40.0
+    """The hand's own damping on the handle (passive, not filtered): a person holding a tool
+    resists fast motion. Without it a human steering a free-jogging robot (take-over, K = 0)
+    through the 4 Hz force bandwidth was measured to oscillate by ±30 mm."""
+    damping_nm_s_per_rad: float = 0.5
     max_force_n: float = 15.0
     """Cap on the human's push (DESIGN.md §8: ≤ 15 N worked on the peg)."""
     max_torque_nm: float = 1.5
@@ -86,7 +91,7 @@ class HumanConfig:
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be > 0, got {v}")
-        for k in ("noise_force_n", "release_hold_s", "integral_gain_per_s"):
+        for k in ("noise_force_n", "release_hold_s", "integral_gain_per_s", "damping_n_s_per_m", "damping_nm_s_per_rad"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{k} must be >= 0, got {v}")
@@ -159,14 +164,24 @@ class SimulatedHuman:
                 self._pressed_at = None
                 self._noticed_at = None
                 target = np.zeros(6)
-        # Limited bandwidth and tremor: a first-order filter on the commanded push.
-        target[:3] += self._rng.normal(0.0, c.noise_force_n, 3) if self._pressed_at is not None else 0.0
+        # Limited bandwidth and tremor: a first-order filter on the commanded push, which stays
+        # within the caps (the filter output is a convex combination of capped targets).
+        if self._pressed_at is not None:
+            target[:3] += self._rng.normal(0.0, c.noise_force_n, 3)
+            target = self._cap(target)
         a = 1.0 - math.exp(-2 * math.pi * c.bandwidth_hz * physics.robot.dt_s)
         self._push += a * (target - self._push)
         if self._pressed_at is None and float(self._push @ self._push) < 1e-4:
             self._push[:] = 0.0
+        out = self._push.copy()
+        if self._pressed_at is not None:
+            tw = physics.robot.tcp_twist()  # TCP frame -> world
+            R = T_meas[:3, :3]
+            out[:3] -= c.damping_n_s_per_m * (R @ tw[:3])
+            out[3:] -= c.damping_nm_s_per_rad * (R @ tw[3:])
+            out = self._cap(out)
         held = self._pressed_at is not None or self.mode == "whole-episode"
-        return self._push.copy(), held
+        return out, held
 
     def _spring(self, T_meas: np.ndarray, intent: Intent, dt: float) -> np.ndarray:
         c = self.config
@@ -181,6 +196,10 @@ class SimulatedHuman:
                 self._integral[:3] += c.integral_gain_per_s * e[:3] * dt
             if float(np.linalg.norm(w[3:])) < c.max_torque_nm:
                 self._integral[3:] += c.integral_gain_per_s * e[3:] * dt
+        return self._cap(w)
+
+    def _cap(self, w: np.ndarray) -> np.ndarray:
+        c = self.config
         f = float(np.linalg.norm(w[:3]))
         if f > c.max_force_n:
             w[:3] *= c.max_force_n / f

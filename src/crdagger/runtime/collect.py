@@ -1,58 +1,89 @@
-"""Run a scripted policy over many cases: demos for the base policy, or a measurement of the
-expert / degraded expert on the fixed test cases. Each finished episode goes to ``on_episode``
-(e.g. the episode store's writer), so nothing accumulates in RAM."""
+"""Collect episodes: demos, plain rollouts, and the three kinds of correction data.
+
+Modes (``CollectConfig.mode``; paper §5.3 "Correction data collection methods"):
+
+- ``expert``: privileged scripted expert demos (for the base policy);
+- ``none``: the policy alone (rollouts; also what evaluation runs);
+- ``delta``: on-policy delta corrections — the policy keeps running, the simulated human pushes
+  the handle through the admittance controller (the paper's method);
+- ``takeover``: HG-DAgger as the paper implemented it — button down clears the command buffer
+  and zeroes the stiffness, the human drives; button up resumes the policy;
+- ``offline``: observe-then-collect — roll the policy out alone, note the cases where it
+  failed, then record fresh expert demos from those initial conditions (same case, a new seed
+  for the expert's variation and the noise);
+- ``whole_episode`` (K, with delta): the first K episodes hold the button from start to end
+  (the paper's second decomposition strategy: 15 of 50).
+
+Each finished episode goes to ``on_episode`` (e.g. the store writer), so nothing accumulates.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
 from crdagger.runtime.episode import EpisodeRecording, RuntimeConfig, run_episode
+from crdagger.runtime.policies import PolicyFactory, PolicySpec
 from crdagger.sim.tasks.base import Case, Task
 
-Scripted = Literal["expert", "degraded"]
-"""``expert``: privileged state + force rules; ``degraded``: noisy observations, no force."""
-Cases = Literal["train", "test"]
+MODES = ("expert", "none", "delta", "takeover", "offline")
+CASE_SETS = ("train", "test")
 
 
 @dataclass
 class CollectConfig:
     """Attributes:
-    policy: which scripted policy runs.
-    episodes: how many episodes (with ``cases="test"``: at most the test list, cycled if more).
+    mode: see the module docstring.
+    policy: what runs under the controller (``expert``, ``degraded-expert`` or a checkpoint);
+        ignored for ``mode="expert"``.
+    residual: a residual checkpoint on top of a base checkpoint (DAgger rounds > 1).
+    episodes: how many episodes to store (with ``cases="test"``: the test list, cycled).
     cases: ``train`` = fresh cases from the training distribution; ``test`` = the fixed list.
-    seed: seeds case sampling, expert variation and observation noise.
-    case_seed: with ``cases="test"``, draw a fresh list from the test distribution with this
-        seed instead of the fixed one.
+    seed: seeds case sampling, policy/expert variation, observation noise and the human.
+    case_seed: with ``cases="test"``, draw a fresh list from the test distribution.
+    whole_episode: with ``delta``, this many episodes are corrected throughout.
+    max_rollouts: ``offline``: at most this many observation rollouts to find failures.
     runtime: loop settings.
     """
 
-    policy: Scripted = "expert"
+    mode: str = "expert"
+    policy: str = "degraded-expert"
+    residual: str | None = None
     episodes: int = 10
-    cases: Cases = "train"
+    cases: str = "train"
     seed: int = 0
     case_seed: int | None = None
+    whole_episode: int = 0
+    max_rollouts: int | None = None
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self):
-        if self.policy not in ("expert", "degraded"):
-            raise ValueError(f"policy must be 'expert' or 'degraded', got {self.policy!r}")
-        if self.cases not in ("train", "test"):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; valid: {', '.join(MODES)}")
+        if self.cases not in CASE_SETS:
             raise ValueError(f"cases must be 'train' or 'test', got {self.cases!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not (0 <= self.whole_episode <= self.episodes):
+            raise ValueError(f"whole_episode must be in [0, episodes], got {self.whole_episode}")
+        if self.whole_episode and self.mode != "delta":
+            raise ValueError("whole-episode corrections are a delta-mode option")
+        spec = PolicySpec(self.policy, self.residual)  # validates the policy in every mode
+        self.spec = PolicySpec("expert") if self.mode == "expert" else spec
 
 
 @dataclass
 class CollectSummary:
-    """Per-episode stage results (ordered) and wall time."""
+    """Per-episode stage results (ordered), correction counts and wall time."""
 
     stages: tuple[str, ...]
     results: list[dict[str, bool]] = field(default_factory=list)
+    corrections: list[int] = field(default_factory=list)
     wall_s: float = 0.0
+    rollouts_observed: int = 0
+    failures_found: int = 0
 
     def rates(self) -> dict[str, tuple[int, int, float, float]]:
         """stage -> (successes, n, Wilson 95% low, high)."""
@@ -67,40 +98,76 @@ class CollectSummary:
         return out
 
 
-def plan_cases(task: Task, cfg: CollectConfig) -> list[tuple[Case, int]]:
+def plan_cases(task: Task, cfg: CollectConfig, n: int | None = None) -> list[tuple[Case, int]]:
     """``(case, episode seed)`` for every episode, fixed by ``cfg.seed``."""
+    n = cfg.episodes if n is None else n
     rng = np.random.default_rng(cfg.seed)
     if cfg.cases == "test":
         tc = task.test_cases(case_seed=cfg.case_seed)
-        cases = [tc[i % len(tc)] for i in range(cfg.episodes)]
+        cases = [tc[i % len(tc)] for i in range(n)]
     else:
-        cases = [task.sample_training_case(rng) for _ in range(cfg.episodes)]
+        cases = [task.sample_training_case(rng) for _ in range(n)]
     return [(c, int(rng.integers(2**31))) for c in cases]
+
+
+def make_human(task: Task, mode: str, seed: int):
+    from crdagger.human.corrector import SimulatedHuman
+    from crdagger.human.cues import cue_for
+
+    cue = cue_for(task)
+    return SimulatedHuman(cue, cue.human, mode=mode, seed=seed)
 
 
 def collect(
     task: Task,
     cfg: CollectConfig,
     on_episode: Callable[[int, EpisodeRecording], None] | None = None,
+    on_rollout: Callable[[int, EpisodeRecording], None] | None = None,
 ) -> CollectSummary:
-    """Run ``cfg.episodes`` episodes; returns the stage-wise summary."""
+    """Run the episodes of ``cfg``; returns the stage-wise summary of the stored episodes."""
     import time
 
     summary = CollectSummary(stages=task.stages)
     t0 = time.perf_counter()
-    privileged = cfg.policy == "expert"
-    mode = "expert" if privileged else "none"
-    for i, (case, seed) in enumerate(plan_cases(task, cfg)):
-        policy = task.expert(
-            case,
-            np.random.default_rng(seed + 1),
-            source="privileged" if privileged else "observed",
-            use_force=privileged,
-        )
-        rec = run_episode(task, case, policy, seed=seed, config=cfg.runtime, mode=mode)
-        rec.meta["policy"] = "expert" if privileged else "degraded-expert"
+    factory = PolicyFactory(task, cfg.spec)
+    if cfg.mode == "offline":
+        plan = _offline_plan(task, cfg, factory, summary, on_rollout)
+        factory = PolicyFactory(task, PolicySpec("expert"))
+    else:
+        plan = plan_cases(task, cfg)
+    for i, (case, seed) in enumerate(plan):
+        policy = factory(case, seed)
+        human = None
+        mode = cfg.mode
+        if cfg.mode in ("delta", "takeover"):
+            hmode = "whole-episode" if i < cfg.whole_episode else cfg.mode
+            human = make_human(task, hmode, seed + 2)
+            mode = "whole-episode" if hmode == "whole-episode" else cfg.mode
+        rec = run_episode(task, case, policy, seed=seed, human=human, config=cfg.runtime, mode=mode)
+        rec.meta["policy"] = cfg.spec.label
         summary.results.append(rec.stage_results)
+        summary.corrections.append(len(rec.meta.get("corrections", [])))
         if on_episode is not None:
             on_episode(i, rec)
     summary.wall_s = time.perf_counter() - t0
     return summary
+
+
+def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, int]]:
+    """Observe the policy on up to ``max_rollouts`` cases; return demo slots on the failures."""
+    n = cfg.max_rollouts or 2 * cfg.episodes
+    failed: list[tuple[Case, int]] = []
+    for j, (case, seed) in enumerate(plan_cases(task, cfg, n)):
+        rec = run_episode(task, case, factory(case, seed), seed=seed, config=cfg.runtime, mode="none")
+        summary.rollouts_observed += 1
+        if on_rollout is not None:
+            on_rollout(j, rec)
+        if not rec.success:
+            failed.append((case, seed))
+        if len(failed) >= cfg.episodes:
+            break
+    summary.failures_found = len(failed)
+    if not failed:
+        raise RuntimeError(f"the policy succeeded in all {summary.rollouts_observed} observed rollouts: no failures to re-demonstrate")
+    rng = np.random.default_rng([cfg.seed, 1])
+    return [(failed[i % len(failed)][0], int(rng.integers(2**31))) for i in range(cfg.episodes)]

@@ -260,9 +260,8 @@ def run_episode(
         twist[k] = robot.tcp_twist()
         w_wrist[k] = w
         if human is not None:
-            wh_tcp = robot.handle_wrench()
-            w_human[k] = wh_tcp
-            w_contact[k] = w - wh_tcp
+            w_human[k] = robot.applied_human_wrench()  # ground truth, never a policy input
+            w_contact[k] = w - robot.handle_wrench()  # what the two sensors give
         else:
             w_contact[k] = w  # nobody on the handle: contact is the whole external wrench
         p_ref[k] = T_ref[:3, 3]

@@ -247,6 +247,15 @@ class SimRobot:
         """The human's wrench alone ``(6,)``, TCP frame, about the TCP (the handle sensor)."""
         return self._external(self._hf, self._ht, self._handle_site, self._m_handle, self._W_tcp_handle)
 
+    def applied_human_wrench(self) -> np.ndarray:
+        """Ground truth of the human's push ``(6,)``, TCP frame, about the TCP (for analysis;
+        the interface itself only has the handle sensor, :meth:`handle_wrench`)."""
+        d = self.data
+        R = d.site_xmat[self._tcp].reshape(3, 3)
+        f, tau = self._human_world[:3], self._human_world[3:]
+        r = d.xipos[self._handle] - d.site_xpos[self._tcp]
+        return np.concatenate((R.T @ f, R.T @ (tau + np.cross(r, f))))
+
     def contact_wrench(self) -> np.ndarray:
         """Contact wrench = wrist - handle ``(6,)``, TCP frame: the residual's force input."""
         return self.wrist_wrench() - self.handle_wrench()

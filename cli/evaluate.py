@@ -1,0 +1,104 @@
+"""``crdagger eval``: stage-wise success of a policy on the task's fixed test cases."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from crdagger.cli.common import console, fail, print_json
+
+
+def resolve_residual(task: str, residual: str | None) -> str | None:
+    from crdagger import workspace
+
+    if residual in (None, "none"):
+        return None
+    if residual in ("latest", "compliant-residual", "residual"):
+        method = "compliant-residual" if residual == "latest" else residual
+        try:
+            return str(workspace.latest_model(task, method))
+        except workspace.MissingStepError as e:
+            fail(str(e))
+    return residual
+
+
+def eval_command(
+    task: Annotated[str | None, typer.Option("--task", help="Task (default: the workspace's).")] = None,
+    policy: Annotated[str | None, typer.Option("--policy", help="Base checkpoint dir, degraded-expert, expert, or 'latest' (default).")] = None,
+    residual: Annotated[str | None, typer.Option("--residual", help="Residual checkpoint dir, or latest / compliant-residual / residual for the newest of that method.")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Rollouts (default: one per test case).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Evaluation seed (noise, sampling).")] = 0,
+    case_seed: Annotated[int | None, typer.Option("--case-seed", help="Draw a fresh test list from the test distribution.")] = None,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 2,
+    base_arm: Annotated[bool, typer.Option("--base-arm/--no-base-arm", help="With --residual, also evaluate the base alone on the same cases.")] = True,
+    out: Annotated[Path | None, typer.Option("--out", help="Store for the rollouts (default: new under data/stores/<task>/).")] = None,
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
+    json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
+) -> None:
+    """Evaluate a policy (and its matched base arm) stage by stage, with Wilson 95% CIs."""
+    from crdagger import workspace
+    from crdagger.cli.collect import resolve_policy
+    from crdagger.sim.tasks import get_task
+
+    task = task or workspace.default_task()
+    try:
+        t = get_task(task)
+    except KeyError as e:
+        fail(str(e.args[0]))
+    pol = policy if policy in ("expert", "degraded-expert") else resolve_policy(t.name, policy)
+    res = resolve_residual(t.name, residual)
+    out = out or workspace.new_store_path(t.name, "evaluations")
+    try:
+        payload = run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=json)
+    except (ValueError, RuntimeError) as e:
+        fail(str(e))
+    if json:
+        print_json(payload)
+        return
+    from rich.table import Table
+
+    arms = payload["arms"]
+    table = Table(title=f"{t.name}: stage-wise success on {payload['episodes']} test rollouts (Wilson 95% CI)")
+    table.add_column("stage")
+    for a in arms:
+        table.add_column(a["label"], justify="right")
+    for i, s in enumerate(t.stages):
+        table.add_row(s, *[f"{a['stages'][i]['success']}/{a['stages'][i]['n']} {a['stages'][i]['rate']:.0%} [{a['stages'][i]['ci_low']:.0%}, {a['stages'][i]['ci_high']:.0%}]" for a in arms])
+    console.print(table)
+    console.print(f"rollouts → {out}")
+
+
+def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=False) -> dict:
+    """Evaluate and store; returns the JSON payload (used by the CLI and the pipeline)."""
+    from rich.progress import Progress
+
+    from crdagger.data.store import EpisodeStore
+    from crdagger.evaluation import EvalConfig, evaluate
+    from crdagger.runtime.policies import PolicySpec
+    from crdagger.tracking import get_tracker
+
+    specs = [PolicySpec(pol, res)]
+    if res is not None and base_arm:
+        specs.append(PolicySpec(pol))
+    cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers)
+    store = EpisodeStore.create(out, t.name, exist_ok=True)
+    arms = []
+    tracker = get_tracker(no_track=no_track)
+    params = {"task": t.name, "policy": pol, "residual": res, "episodes": episodes, "seed": seed, "case_seed": case_seed, "workers": workers}
+    with tracker.run(f"eval-{t.name}", "eval", params=params, tags={"crdagger.step": "eval", "crdagger.task": t.name}) as mlrun:
+        for p in (pol, res):
+            if p is not None and p not in ("expert", "degraded-expert"):
+                mlrun.use_model(p)
+        with store.writer() as writer, Progress(console=console, disable=quiet) as progress:
+            for spec in specs:
+                n = episodes or len(t.test_cases(case_seed=case_seed))
+                bar = progress.add_task(f"eval {spec.label}", total=n)
+                r = evaluate(t, spec, cfg, on_episode=lambda j, rec: (writer.append(rec.to_episode()), progress.advance(bar)))
+                tab = r.table()
+                arms.append({"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")})
+                mlrun.log_table(tab, f"stagewise-{len(arms)}.csv")
+                mlrun.log_metrics({f"{'arm' if len(arms) == 1 else 'base_arm'}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
+        mlrun.log_output("dataset", str(out))
+    return {"task": t.name, "episodes": arms[0]["stages"][0]["n"], "store": str(out), "seed": seed, "case_seed": case_seed, "arms": arms}

@@ -1,0 +1,322 @@
+"""``crdagger report ...``: figures (PNG) and tables (CSV) from episode stores, each also an
+MLflow run (``--no-track`` to skip).
+
+Every report reads the workspace's latest matching stores unless told otherwise, writes to
+``reports/<name>/`` (``--out``), and with ``--json`` prints only its numeric summary.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from crdagger.cli.common import console, err_console, fail, print_json
+
+if TYPE_CHECKING:
+    from crdagger.reports.common import Report
+
+app = typer.Typer(
+    help="Reports: velocity smoothness, distribution shift, stage-wise success, tracking error.",
+    no_args_is_help=True,
+)
+
+Task = Annotated[
+    str | None, typer.Option("--task", help="Task name (default: the workspace's latest task).")
+]
+Out = Annotated[
+    Path | None, typer.Option("--out", help="Output directory (default: reports/<report name>/).")
+]
+Json = Annotated[bool, typer.Option("--json", help="Print the numeric summary only (JSON).")]
+NoTrack = Annotated[bool, typer.Option("--no-track", help="Do not log the report to MLflow.")]
+Stores = Annotated[list[Path] | None, typer.Option(help="Episode store (repeatable).")]
+_HEADLINE = {
+    "velocity-smoothness": "summary",
+    "distribution-shift": "distance",
+    "stagewise": "stagewise",
+    "tracking-error": "episodes",
+}
+
+
+def _task(task: str | None, given: list[Path] | None = None) -> str:
+    if task:
+        return task
+    if given:
+        from crdagger.data.errors import StoreError
+        from crdagger.data.store import EpisodeStore
+
+        try:
+            return EpisodeStore.open(given[0]).task
+        except StoreError as e:
+            fail(str(e))
+    from crdagger.workspace import default_task
+
+    return default_task()
+
+
+def _resolve(given: list[Path] | None, default: Any) -> list[Path]:
+    """The stores the user named, else ``default()`` (MissingStepError -> exit 2)."""
+    from crdagger.workspace import MissingStepError
+
+    if given:
+        return list(given)
+    try:
+        d = default()
+    except MissingStepError as e:
+        fail(str(e))
+    return d if isinstance(d, list) else [d]
+
+
+def _metrics(summary: Any, prefix: str = "") -> dict[str, float]:
+    """Numbers of the summary as MLflow metrics (dotted keys, characters MLflow accepts)."""
+    out: dict[str, float] = {}
+    if isinstance(summary, dict):
+        for k, v in summary.items():
+            out.update(_metrics(v, f"{prefix}{k}."))
+    elif isinstance(summary, list):
+        for k, v in enumerate(summary):
+            out.update(_metrics(v, f"{prefix}{k}."))
+    elif isinstance(summary, bool):
+        pass
+    elif isinstance(summary, int | float):
+        key = re.sub(r"[^A-Za-z0-9_\-. :/]", "_", prefix[:-1])[:250]
+        out[key] = float(summary)
+    return out
+
+
+def _build(fn: Any, *args: Any, **kw: Any) -> Report:
+    from crdagger.data.errors import StoreError
+
+    try:
+        return fn(*args, **kw)
+    except (StoreError, ValueError) as e:  # InputError is a ValueError
+        fail(str(e))
+
+
+def _finish(
+    report: Report, task: str, out: Path | None, json: bool, no_track: bool, params: dict
+) -> None:
+    """Save PNG/CSV/summary, log the run, print the summary."""
+    from crdagger import workspace
+
+    out_dir = out if out is not None else workspace.reports_dir() / report.name
+    try:
+        written = report.save(out_dir)
+    except OSError as e:
+        report.close()
+        fail(f"cannot write {out_dir}: {e}")
+    run_id = _log(report, task, out_dir, no_track, params)
+    report.close()
+    if json:
+        print_json(
+            {
+                "report": report.name,
+                "task": task,
+                **report.summary,
+                "out": str(out_dir),
+                "files": {k: str(v) for k, v in written.items()},
+                "run_id": run_id,
+            }
+        )
+        return
+    from rich.table import Table
+
+    df = report.tables[_HEADLINE[report.name]]
+    table = Table(title=f"{task}: {report.name}")
+    for c in df.columns:
+        table.add_column(str(c), justify="left" if df[c].dtype == object else "right")
+    for row in df.itertuples(index=False):
+        table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
+    console.print(table)
+    for name, p in written.items():
+        console.print(f"{name}: {p}")
+    if run_id:
+        console.print(f"logged as MLflow run {run_id}")
+
+
+def _log(report: Report, task: str, out_dir: Path, no_track: bool, params: dict) -> str | None:
+    from crdagger.tracking import TrackingError, get_tracker
+    from crdagger.tracking import tags as T
+
+    tracker = get_tracker(no_track=no_track)
+    try:
+        with tracker.run(
+            f"report-{report.name}-{task}",
+            experiment=task,
+            params={"report": report.name, **params},
+            tags={T.STEP: "report", T.TASK: task},
+        ) as run:
+            for inp in report.inputs:
+                run.log_dataset(inp["path"], inp["digest"], inp["role"], context="evaluation")
+            for name, fig in report.figures.items():
+                run.log_figure(fig, f"{name}.png")
+            for name, df in report.tables.items():
+                run.log_table(df, f"{name}.csv")
+            run.log_dict(report.summary, "summary.json")
+            run.log_metrics(_metrics(report.summary))
+            run.log_output("report", out_dir)
+            return run.run_id
+    except TrackingError as e:
+        err_console.print(f"[yellow]warning:[/] not logged ({e}); the report is in {out_dir}")
+        return None
+
+
+@app.command("velocity-smoothness")
+def velocity_smoothness_cmd(
+    task: Task = None,
+    delta: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Store(s) of on-policy delta corrections (default: latest holding them)."
+        ),
+    ] = None,
+    takeover: Annotated[
+        list[Path] | None,
+        typer.Option(help="Store(s) of take-over corrections (default: latest holding them)."),
+    ] = None,
+    window_s: Annotated[
+        float, typer.Option(help="Half-width of the window around events (seconds).")
+    ] = 1.5,
+    post_s: Annotated[float, typer.Option(help="'Right after the switch' window (seconds).")] = 0.5,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """TCP speed within ±1.5 s of correction starts/ends: on-policy delta vs take-over."""
+    from crdagger.reports.data_quality import velocity_smoothness
+    from crdagger.reports.inputs import corrections_store
+
+    t = _task(task, delta or takeover)
+    d = _resolve(delta, lambda: corrections_store(t, "delta"))
+    k = _resolve(takeover, lambda: corrections_store(t, "takeover"))
+    rep = _build(velocity_smoothness, d, k, window_s=window_s, post_s=post_s)
+    _finish(
+        rep,
+        t,
+        out,
+        json,
+        no_track,
+        {"delta": d, "takeover": k, "window_s": window_s, "post_s": post_s},
+    )
+
+
+@app.command("distribution-shift")
+def distribution_shift_cmd(
+    task: Task = None,
+    demos: Annotated[
+        list[Path] | None, typer.Option(help="Store(s) of base demos (default: latest demos).")
+    ] = None,
+    delta: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Store(s) of on-policy delta corrections (default: latest holding them)."
+        ),
+    ] = None,
+    takeover: Annotated[
+        list[Path] | None,
+        typer.Option(help="Store(s) of take-over corrections (default: latest holding them)."),
+    ] = None,
+    points: Annotated[int, typer.Option(min=2, help="Samples of normalised time.")] = 101,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """Time-normalised TCP trajectories per axis: base demos vs delta vs take-over, with the
+    Wasserstein-1 distance of each mode to the demos."""
+    from crdagger.reports.data_quality import distribution_shift
+    from crdagger.reports.inputs import corrections_store
+    from crdagger.workspace import latest_store
+
+    t = _task(task, demos or delta or takeover)
+    m = _resolve(demos, lambda: latest_store(t, "demos"))
+    d = _resolve(delta, lambda: corrections_store(t, "delta"))
+    k = _resolve(takeover, lambda: corrections_store(t, "takeover"))
+    rep = _build(distribution_shift, m, d, k, n_points=points)
+    _finish(rep, t, out, json, no_track, {"demos": m, "delta": d, "takeover": k, "points": points})
+
+
+@app.command("stagewise")
+def stagewise_cmd(
+    task: Task = None,
+    eval: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--eval",
+            help="Evaluation store (repeatable; default: the latest evaluations store, which "
+            "holds the policy and its matched base arm).",
+        ),
+    ] = None,
+    label: Annotated[
+        list[str] | None,
+        typer.Option(help="Method name for the i-th --eval store (default: episodes' policy)."),
+    ] = None,
+    latest_per_method: Annotated[
+        bool,
+        typer.Option(
+            help="With several --eval stores: take each method from the last store that has it "
+            "(a re-evaluation supersedes) instead of pooling its episodes."
+        ),
+    ] = False,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """Stage-wise success per method with Wilson 95% intervals (bars + table)."""
+    from crdagger.reports.stagewise import stagewise_success
+    from crdagger.workspace import latest_store
+
+    if label and not eval:
+        fail("--label names --eval stores: give the stores with --eval")
+    if label and len(label) > len(eval or []):
+        fail(f"{len(label)} --label values for {len(eval or [])} --eval stores")
+    t = _task(task, eval)
+    e = _resolve(eval, lambda: latest_store(t, "evaluations"))
+    rep = _build(stagewise_success, e, label, latest_per_method=latest_per_method)
+    _finish(
+        rep,
+        t,
+        out,
+        json,
+        no_track,
+        {"eval": e, "labels": label or [], "latest_per_method": latest_per_method},
+    )
+
+
+@app.command("tracking-error")
+def tracking_error_cmd(
+    task: Task = None,
+    store: Annotated[
+        Path | None, typer.Option(help="Episode store (default: latest corrections store).")
+    ] = None,
+    pre_window_s: Annotated[
+        float, typer.Option(help="Window before each correction start (seconds).")
+    ] = 0.5,
+    lookahead_ms: Annotated[
+        float | None,
+        typer.Option(
+            help="Compare with the reference Δt earlier [ms] (default: the labels' "
+            "look-ahead if decomposed, else 0)."
+        ),
+    ] = None,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """Max/RMS tracking error per episode and before each correction, with histograms, and the
+    corrections `crdagger decompose` flagged as possibly misread."""
+    from crdagger.reports.tracking_error import tracking_error
+    from crdagger.workspace import latest_store
+
+    t = _task(task, [store] if store else None)
+    (s,) = _resolve([store] if store else None, lambda: latest_store(t, "corrections"))
+    rep = _build(tracking_error, s, pre_window_s=pre_window_s, lookahead_ms=lookahead_ms)
+    _finish(
+        rep,
+        t,
+        out,
+        json,
+        no_track,
+        {"store": s, "pre_window_s": pre_window_s, "lookahead_ms": rep.summary["lookahead_ms"]},
+    )

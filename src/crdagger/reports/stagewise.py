@@ -1,0 +1,204 @@
+"""Stage-wise success per method with Wilson 95% intervals (the paper's Appendix figure
+"Stage-wise Success rates": one row per task, one column per stage, each the success rate *up to*
+that stage).
+
+An episode reaches stage ``k`` when it reached every stage ``<= k`` (the tasks already record
+``stage_results`` that way; it is enforced here again so hand-made or merged stores agree).
+Methods are named by the episodes' ``meta.policy`` unless the caller labels a store.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+from scipy.stats import binomtest
+
+from crdagger.data.schema import EpisodeMeta
+from crdagger.reports.common import InputError, Report, StoresArg, input_record, open_stores, pyplot
+
+__all__ = ["method_label", "stagewise_success", "stagewise_table", "wilson_ci"]
+
+
+def wilson_ci(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (``scipy.stats.binomtest``)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    ci = binomtest(int(successes), int(n)).proportion_ci(
+        confidence_level=confidence, method="wilson"
+    )
+    return float(ci.low), float(ci.high)
+
+
+def method_label(meta: EpisodeMeta, store_path: str | os.PathLike[str]) -> str:
+    """The method an episode belongs to: its ``policy`` string, else the store's name."""
+    return meta.policy or os.path.basename(os.fspath(store_path)).removesuffix(".zarr")
+
+
+def _stage_order(metas: Iterable[EpisodeMeta]) -> list[str]:
+    order: list[str] = []
+    for m in metas:
+        for s in m.stage_results:
+            if s not in order:
+                order.append(s)
+    return order
+
+
+def stagewise_table(
+    episodes: Iterable[tuple[str, EpisodeMeta]], confidence: float = 0.95
+) -> pd.DataFrame:
+    """``(method, meta)`` pairs -> one row per task × method × stage.
+
+    Columns: ``task``, ``method``, ``stage_index`` (1-based), ``stage``, ``successes``, ``n``,
+    ``rate``, ``ci_low``, ``ci_high`` (Wilson, ``confidence``). Stages keep the order the
+    episodes record them in; a stage an episode does not list counts as not reached.
+    """
+    episodes = list(episodes)
+    rows = []
+    tasks = list(dict.fromkeys(m.task for _, m in episodes))
+    for task in tasks:
+        of_task = [(lab, m) for lab, m in episodes if m.task == task]
+        stages = _stage_order(m for _, m in of_task)
+        for method in dict.fromkeys(lab for lab, _ in of_task):
+            metas = [m for lab, m in of_task if lab == method]
+            reached = np.array([[m.stage_results.get(s, False) for s in stages] for m in metas])
+            upto = np.cumprod(reached, axis=1).astype(bool) if stages else reached
+            for k, stage in enumerate(stages):
+                ok = int(upto[:, k].sum())
+                lo, hi = wilson_ci(ok, len(metas), confidence)
+                rows.append(
+                    {
+                        "task": task,
+                        "method": method,
+                        "stage_index": k + 1,
+                        "stage": stage,
+                        "successes": ok,
+                        "n": len(metas),
+                        "rate": ok / len(metas),
+                        "ci_low": lo,
+                        "ci_high": hi,
+                    }
+                )
+    cols = ["task", "method", "stage_index", "stage", "successes", "n", "rate", "ci_low", "ci_high"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def stagewise_success(
+    stores: StoresArg,
+    labels: Sequence[str | None] | None = None,
+    *,
+    latest_per_method: bool = False,
+    confidence: float = 0.95,
+) -> Report:
+    """Stage-wise success bars with Wilson intervals from evaluation stores.
+
+    Args:
+        stores: evaluation store(s), oldest first.
+        labels: per store, a method name for all its episodes (``None`` entries, or fewer
+            labels than stores: name by :func:`method_label`).
+        latest_per_method: take each method from the last store (in ``stores`` order) that has
+            it, so re-evaluating a method supersedes its older evaluation instead of pooling
+            with it (what ``crdagger report stagewise`` does with its default inputs).
+        confidence: of the intervals.
+
+    Returns:
+        A :class:`Report` with table ``stagewise`` (:func:`stagewise_table`) and figure
+        ``stagewise``.
+    """
+    opened = open_stores(stores)
+    labels = list(labels or [])
+    if len(labels) > len(opened):
+        raise ValueError(f"{len(labels)} labels for {len(opened)} stores")
+    labels += [None] * (len(opened) - len(labels))
+    per_store = []
+    for store, label in zip(opened, labels, strict=True):
+        eps = [(label or method_label(store.meta(i), store.path), i) for i in store.episode_ids]
+        per_store.append((store, eps))
+    if latest_per_method:
+        owner: dict[str, int] = {}
+        for k, (_, eps) in enumerate(per_store):
+            for lab, _ in eps:
+                owner[lab] = k
+        per_store = [
+            (s, [(lab, i) for lab, i in eps if owner[lab] == k])
+            for k, (s, eps) in enumerate(per_store)
+        ]
+    pairs = [(lab, store.meta(i)) for store, eps in per_store for lab, i in eps]
+    if not pairs:
+        raise InputError("no evaluation episodes in " + ", ".join(str(s.path) for s in opened))
+    if not any(m.stage_results for _, m in pairs):
+        raise InputError("the evaluation episodes record no stage results (meta.stage_results)")
+    table = stagewise_table(pairs, confidence)
+    inputs = [input_record("evaluation", s, [i for _, i in eps]) for s, eps in per_store if eps]
+    summary = {"confidence": confidence, "interval": "Wilson", "tasks": {}}
+    for task, dt in table.groupby("task", sort=False):
+        summary["tasks"][task] = {
+            method: {
+                "n": int(dm["n"].iloc[0]),
+                "stages": {
+                    r["stage"]: {
+                        "successes": r["successes"],
+                        "rate": r["rate"],
+                        "ci": [r["ci_low"], r["ci_high"]],
+                    }
+                    for r in dm.to_dict("records")
+                },
+            }
+            for method, dm in dt.groupby("method", sort=False)
+        }
+    fig = _plot(table, confidence)
+    return Report(
+        "stagewise", summary, tables={"stagewise": table}, figures={"stagewise": fig}, inputs=inputs
+    )
+
+
+def _plot(table: pd.DataFrame, confidence: float):
+    plt = pyplot()
+    from matplotlib.ticker import PercentFormatter
+
+    tasks = list(dict.fromkeys(table["task"]))
+    n_stage = max(int(table[table["task"] == t]["stage_index"].max()) for t in tasks)
+    fig, axes = plt.subplots(
+        len(tasks),
+        1,
+        figsize=(max(6.5, 2.4 * n_stage + 2.5), 3.6 * len(tasks)),
+        squeeze=False,
+        constrained_layout=True,
+    )
+    cmap = plt.get_cmap("tab10")
+    for ax, task in zip(axes[:, 0], tasks, strict=True):
+        dt = table[table["task"] == task]
+        methods = list(dict.fromkeys(dt["method"]))
+        stages = list(dict.fromkeys(dt["stage"]))
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            dm = dt[dt["method"] == method].sort_values("stage_index")
+            x = np.arange(len(dm)) + (j - (len(methods) - 1) / 2) * width
+            rate = dm["rate"].to_numpy()
+            err = np.stack([rate - dm["ci_low"].to_numpy(), dm["ci_high"].to_numpy() - rate])
+            ax.bar(
+                x,
+                rate,
+                width * 0.95,
+                yerr=err,
+                capsize=3,
+                color=cmap(j % 10),
+                label=f"{method} (n={int(dm['n'].iloc[0])})",
+            )
+            for xi, r, top in zip(x, rate, dm["ci_high"].to_numpy(), strict=True):
+                ax.text(xi, top + 0.015, f"{r:.0%}", ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(
+            np.arange(len(stages)), [f"{k + 1}. {s}" for k, s in enumerate(stages)], fontsize=9
+        )
+        ax.set_ylim(0, 1.12)
+        ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+        ax.set_ylabel("success up to stage")
+        ax.set_title(
+            f"{task}: stage-wise success rate (error bars: Wilson {confidence:.0%} CI)",
+            fontsize=10,
+        )
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="method")
+    return fig
