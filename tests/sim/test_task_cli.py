@@ -26,8 +26,8 @@ def test_tasks_list_json():
         (["tasks", "show", "book-flip", "--out", "{tmp}/a.txt"], ".png"),
         (["collect", "--task", "peg", "--out", "{tmp}/s"], "valid tasks"),
         (
-            ["collect", "--task", "book-flip", "--mode", "delta", "--out", "{tmp}/s"],
-            "valid: expert, degraded",
+            ["collect", "--task", "book-flip", "--mode", "teleport", "--out", "{tmp}/s"],
+            "valid: expert, none, delta, takeover, offline",
         ),
         (["tasks", "replay", "{tmp}/nostore", "--out", "{tmp}/c.gif"], "does not exist"),
     ],
