@@ -1,0 +1,14 @@
+"""Suite-wide isolation: nothing a test runs writes into the checkout's data/ or reports/."""
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _isolated_workspace(tmp_path_factory, monkeypatch):
+    """Every test gets the same throwaway workspace (tests that need their own set
+    ``CRDAGGER_HOME`` themselves); the MLflow store under it is created once per session."""
+    home = tmp_path_factory.getbasetemp() / "workspace"
+    home.mkdir(exist_ok=True)
+    monkeypatch.setenv("CRDAGGER_HOME", str(home))
+    monkeypatch.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
