@@ -79,32 +79,25 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
 
     from crdagger.data.errors import StoreError
     from crdagger.data.store import EpisodeStore
-    from crdagger.runtime.collect import CollectConfig
-    from crdagger.runtime.collect import collect as run
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.tracking import get_tracker
 
     try:
         cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode)
     except ValueError as e:
         fail(str(e))
-    try:
-        store = EpisodeStore.create(out, t.name, exist_ok=True)
-        writer = store.writer()
-    except (StoreError, OSError) as e:
-        fail(f"cannot write store {out}: {e}")
-    ids: list[int] = []
     params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cases, "case_seed": case_seed, "seed": seed}
     tracker = get_tracker(no_track=no_track)
-    with tracker.run(f"collect-{mode}-{t.name}", "collect", params=params, tags={"crdagger.step": "collect", "crdagger.task": t.name}) as mlrun:
-        if pol not in ("expert", "degraded-expert"):
-            mlrun.use_model(pol)
-        with writer, Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, disable=json) as progress:
+    with tracker.run(f"collect-{mode}-{t.name}", t.name, params=params, tags={"crdagger.step": "collect", "crdagger.task": t.name}) as mlrun:
+        for p in (pol, residual):
+            if p is not None and p not in ("expert", "degraded-expert"):
+                mlrun.use_model(p)
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, disable=json) as progress:
             bar = progress.add_task(f"{t.name} {mode}", total=episodes)
             n_ok = n_corr = 0
 
             def on_episode(i, rec):
                 nonlocal n_ok, n_corr
-                ids.append(writer.append(rec.to_episode()))
                 n_ok += rec.success
                 n_corr += len(rec.meta.get("corrections", []))
                 desc = f"{t.name} {mode}: {n_ok}/{i + 1} succeeded"
@@ -114,7 +107,9 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
                 mlrun.log_metrics({"success": float(rec.success), "corrections": float(len(rec.meta.get("corrections", [])))}, step=i)
 
             try:
-                summary = run(t, cfg, on_episode=on_episode)
+                summary, ids = collect_to_store(t, cfg, out, on_episode=on_episode)
+            except (StoreError, OSError) as e:
+                fail(f"cannot write store {out}: {e}")
             except (RuntimeError, ValueError) as e:
                 fail(str(e))
         rates = summary.rates()

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from crdagger.cli.common import console, err_console, fail, print_json
 
 

@@ -71,11 +71,10 @@ def eval_command(
 
 
 def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=False) -> dict:
-    """Evaluate and store; returns the JSON payload (used by the CLI and the pipeline)."""
+    """Evaluate and store; returns the JSON payload."""
     from rich.progress import Progress
 
-    from crdagger.data.store import EpisodeStore
-    from crdagger.evaluation import EvalConfig, evaluate
+    from crdagger.evaluation import EvalConfig, evaluate_arms
     from crdagger.runtime.policies import PolicySpec
     from crdagger.tracking import get_tracker
 
@@ -83,22 +82,21 @@ def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_
     if res is not None and base_arm:
         specs.append(PolicySpec(pol))
     cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers)
-    store = EpisodeStore.create(out, t.name, exist_ok=True)
-    arms = []
-    tracker = get_tracker(no_track=no_track)
-    params = {"task": t.name, "policy": pol, "residual": res, "episodes": episodes, "seed": seed, "case_seed": case_seed, "workers": workers}
-    with tracker.run(f"eval-{t.name}", "eval", params=params, tags={"crdagger.step": "eval", "crdagger.task": t.name}) as mlrun:
+    n = episodes or len(t.test_cases(case_seed=case_seed))
+    params = {"task": t.name, "policy": pol, "residual": res, "episodes": n, "seed": seed, "case_seed": case_seed, "workers": workers}
+    with get_tracker(no_track=no_track).run(f"eval-{t.name}", t.name, params=params, tags={"crdagger.step": "eval", "crdagger.task": t.name}) as mlrun:
         for p in (pol, res):
             if p is not None and p not in ("expert", "degraded-expert"):
                 mlrun.use_model(p)
-        with store.writer() as writer, Progress(console=console, disable=quiet) as progress:
-            for spec in specs:
-                n = episodes or len(t.test_cases(case_seed=case_seed))
-                bar = progress.add_task(f"eval {spec.label}", total=n)
-                r = evaluate(t, spec, cfg, on_episode=lambda j, rec: (writer.append(rec.to_episode()), progress.advance(bar)))
-                tab = r.table()
-                arms.append({"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")})
-                mlrun.log_table(tab, f"stagewise-{len(arms)}.csv")
-                mlrun.log_metrics({f"{'arm' if len(arms) == 1 else 'base_arm'}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
+        with Progress(console=console, disable=quiet) as progress:
+            bars = {s.label: progress.add_task(f"eval {s.label}", total=n) for s in specs}
+            results = evaluate_arms(t, specs, cfg, out, on_episode=lambda spec, j, rec: progress.advance(bars[spec.label]))
+        arms = []
+        for i, (spec, r) in enumerate(zip(specs, results, strict=True)):
+            tab = r.table()
+            arms.append({"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")})
+            mlrun.log_table(tab, f"stagewise-{spec.label}.csv")
+            prefix = "policy" if i == 0 else "base_arm"
+            mlrun.log_metrics({f"{prefix}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
         mlrun.log_output("dataset", str(out))
-    return {"task": t.name, "episodes": arms[0]["stages"][0]["n"], "store": str(out), "seed": seed, "case_seed": case_seed, "arms": arms}
+    return {"task": t.name, "episodes": n, "store": str(out), "seed": seed, "case_seed": case_seed, "arms": arms}

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import collect, control, data, decompose, evaluate, report, runs, tasks
+from crdagger.cli import collect, control, data, decompose, evaluate, report, runs, tasks, train
 
 app = typer.Typer(
     name="crdagger",
@@ -20,6 +20,7 @@ app = typer.Typer(
 app.add_typer(control.app, name="control")
 app.add_typer(data.app, name="data")
 app.command("decompose")(decompose.decompose)
+app.command("train")(train.train)
 app.command("eval")(evaluate.eval_command)
 app.add_typer(tasks.app, name="tasks")
 app.command("collect")(collect.collect)

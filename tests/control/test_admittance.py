@@ -3,7 +3,12 @@ import math
 import numpy as np
 import pytest
 
-from crdagger.control import AdmittanceConfig, AdmittanceController, TimedPoseBuffer, lookahead_delta
+from crdagger.control import (
+    AdmittanceConfig,
+    AdmittanceController,
+    TimedPoseBuffer,
+    lookahead_delta,
+)
 from crdagger.control.so3 import exp_so3, log_so3
 from crdagger.sim.tuning import spring_mass_damper
 

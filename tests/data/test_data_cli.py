@@ -6,9 +6,10 @@ import json
 
 import pytest
 import typer
+from typer.testing import CliRunner
+
 from crdagger.cli import data as data_cli
 from crdagger.cli.decompose import decompose
-from typer.testing import CliRunner
 
 runner = CliRunner()
 

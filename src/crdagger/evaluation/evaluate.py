@@ -136,3 +136,28 @@ def _iter_chunk(task, spec, items, runtime):
         rec = run_episode(task, case, factory(case, seed), seed=seed, config=runtime, mode="none")
         rec.meta["policy"] = spec.label
         yield rec
+
+
+def evaluate_arms(
+    task,
+    specs: list[PolicySpec],
+    cfg: EvalConfig,
+    path,
+    on_episode: Callable[[PolicySpec, int, EpisodeRecording], None] | None = None,
+) -> list[EvalResult]:
+    """Evaluate each spec on the same cases and seeds, writing every rollout to one store
+    (episode metadata ``policy`` tells the arms apart)."""
+    from crdagger.data.store import EpisodeStore
+
+    store = EpisodeStore.create(path, task.name, exist_ok=True)
+    out = []
+    with store.writer() as writer:
+        for spec in specs:
+
+            def write(j: int, rec: EpisodeRecording, spec=spec) -> None:
+                writer.append(rec.to_episode())
+                if on_episode is not None:
+                    on_episode(spec, j, rec)
+
+            out.append(evaluate(task, spec, cfg, on_episode=write))
+    return out

@@ -68,8 +68,12 @@ class ResidualConfig:
     def action_dim(self) -> int:
         return 15 if self.use_force else 9
 
-    def to_dict(self) -> dict:
+    def to_json(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> ResidualConfig:
+        return cls(**d)
 
 
 class CausalForceEncoder(nn.Module):
@@ -178,7 +182,12 @@ class CompliantResidualPolicy(nn.Module):
         return a * self.action_std + self.action_mean
 
     # -- training and inference ----------------------------------------------------------
-    def loss(self, embedding, poses, wrench, actions, weight=None) -> torch.Tensor:
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None):
+        """The fit loop's interface: ``(loss, {name: value})`` on a batch dict."""
+        loss = self.loss(batch["embedding"], batch["poses"], batch.get("wrench"), batch["actions"], generator=generator)
+        return loss, {"loss": float(loss.detach())}
+
+    def loss(self, embedding, poses, wrench, actions, weight=None, generator=None) -> torch.Tensor:
         """Mean training loss over the batch; ``actions``: ``(B, H, A)`` unnormalised labels."""
         c = self.config
         f = self._features(embedding, poses, wrench)
@@ -194,8 +203,8 @@ class CompliantResidualPolicy(nn.Module):
             nll = 0.5 * (logvar + (y - mu) ** 2 * torch.exp(-logvar))
             per = (nll * torch.exp(0.5 * logvar).detach()).mean(dim=(1, 2))
         else:
-            x0 = torch.randn_like(y)
-            t = torch.rand(B, device=y.device)
+            x0 = torch.randn(y.shape, generator=generator, dtype=y.dtype)
+            t = torch.rand(B, generator=generator, dtype=y.dtype)
             xt = (1 - t)[:, None, None] * x0 + t[:, None, None] * y
             per = ((self.head(xt, t, f) - (y - x0)) ** 2).mean(dim=(1, 2))
         return per.mean() if weight is None else (per * weight).sum() / weight.sum()

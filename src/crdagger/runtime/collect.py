@@ -171,3 +171,27 @@ def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, i
         raise RuntimeError(f"the policy succeeded in all {summary.rollouts_observed} observed rollouts: no failures to re-demonstrate")
     rng = np.random.default_rng([cfg.seed, 1])
     return [(failed[i % len(failed)][0], int(rng.integers(2**31))) for i in range(cfg.episodes)]
+
+
+def collect_to_store(
+    task: Task,
+    cfg: CollectConfig,
+    path,
+    on_episode: Callable[[int, EpisodeRecording], None] | None = None,
+) -> tuple[CollectSummary, list[int]]:
+    """:func:`collect` into an episode store (created, or appended to if it exists for the
+    same task); each episode is committed as it finishes. Returns the summary and the new
+    episode ids."""
+    from crdagger.data.store import EpisodeStore
+
+    store = EpisodeStore.create(path, task.name, exist_ok=True)
+    ids: list[int] = []
+    with store.writer() as writer:
+
+        def write(i: int, rec: EpisodeRecording) -> None:
+            ids.append(writer.append(rec.to_episode()))
+            if on_episode is not None:
+                on_episode(i, rec)
+
+        summary = collect(task, cfg, on_episode=write)
+    return summary, ids

@@ -54,7 +54,13 @@ class PolicyFactory:
         self.task, self.spec = task, spec
         self._base = self._residual = None
         if spec.base not in SCRIPTED:
+            import torch
+
             from crdagger.policies.base import BasePolicy
+
+            # Batch-1 inference is latency-bound: one thread is as fast as two on an idle
+            # machine and far faster on a loaded one (measured: 2 threads collapse under load).
+            torch.set_num_threads(1)
 
             self._base = BasePolicy.load(spec.base, expect_task=task.name, expect_obs_width=task.obs_dim)
             if spec.residual is not None:

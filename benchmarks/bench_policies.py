@@ -1,0 +1,109 @@
+"""Cost of the diffusion base policy, as ratios to its budgets (DESIGN.md §6).
+
+    python benchmarks/bench_policies.py [--threads 2] [--obs-dim 12] [--json]
+
+Prints the batch-1 inference time of one re-plan (encode + 16 DDIM denoiser steps -> 32 poses)
+as a ratio to the 1 s budget and to the 50 ms target, the parameter count, and training speed
+(optimiser steps/s and samples/s at batch 128). Best of several repeats: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from crdagger.policies.base import BasePolicy
+from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+
+BUDGET_S, TARGET_S = 1.0, 0.050
+
+
+def _best(fn, n: int, repeats: int) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--obs-dim", type=int, default=12)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--down-dims", type=int, nargs="+", default=None)
+    ap.add_argument("--kernel-size", type=int, default=None)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    over: dict = {}
+    if args.down_dims:
+        over["down_dims"] = tuple(args.down_dims)
+    if args.kernel_size:
+        over["kernel_size"] = args.kernel_size
+    cfg = DiffusionConfig(obs_dim=args.obs_dim, **over)
+    model = DiffusionPolicy(cfg)
+    model.fit_normalizers(torch.randn(256, cfg.obs_dim), torch.randn(256, cfg.action_dim))
+    policy = BasePolicy(model, seed=0)
+    hist = torch.randn(cfg.n_obs_steps, cfg.obs_dim).numpy()
+    infer_s = _best(lambda: policy.act(hist), n=5, repeats=5)
+
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-4)
+    batch = {
+        "obs": torch.randn(args.batch, cfg.n_obs_steps, cfg.obs_dim),
+        "action": torch.randn(args.batch, cfg.horizon, cfg.action_dim),
+    }
+
+    def step() -> None:
+        loss, _ = model.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step_s = _best(step, n=5, repeats=3)
+    out = {
+        "threads": args.threads,
+        "obs_dim": cfg.obs_dim,
+        "down_dims": list(cfg.down_dims),
+        "kernel_size": cfg.kernel_size,
+        "parameters": model.n_parameters(),
+        "encoder_parameters": sum(p.numel() for p in model.encoder.parameters()),
+        "denoiser_parameters": sum(p.numel() for p in model.denoiser.parameters()),
+        "ddim_steps": cfg.num_inference_steps,
+        "inference_batch1_s": infer_s,
+        "inference_ratio_to_budget_1s": infer_s / BUDGET_S,
+        "inference_ratio_to_target_50ms": infer_s / TARGET_S,
+        "train_batch": args.batch,
+        "train_steps_per_s": 1.0 / step_s,
+        "train_samples_per_s": args.batch / step_s,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(
+            f"diffusion base policy: {out['parameters']:,} parameters "
+            f"(encoder {out['encoder_parameters']:,}, U-Net {out['denoiser_parameters']:,}), "
+            f"{args.threads} thread(s)"
+        )
+        print(
+            f"  batch-1 re-plan ({cfg.num_inference_steps} DDIM steps): {infer_s * 1e3:.1f} ms = "
+            f"{out['inference_ratio_to_budget_1s']:.3f} x the 1 s budget, "
+            f"{out['inference_ratio_to_target_50ms']:.2f} x the 50 ms target"
+        )
+        print(
+            f"  training at batch {args.batch}: {out['train_steps_per_s']:.1f} steps/s "
+            f"({out['train_samples_per_s']:.0f} samples/s)"
+        )
+    return out
+
+
+if __name__ == "__main__":
+    main()

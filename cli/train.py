@@ -1,0 +1,272 @@
+"""``crdagger train``: one command for every update method (the method picks network, data and
+labels; all share one fit loop)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from crdagger.cli.common import console, err_console, fail, print_json
+
+
+def train(
+    method: Annotated[
+        str,
+        typer.Option(
+            help="base | retrain | finetune | finetune-kl | compliant-residual | residual."
+        ),
+    ] = "compliant-residual",
+    task: Annotated[
+        str | None, typer.Option(help="Task name (default: the workspace's latest task).")
+    ] = None,
+    data: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Episode store(s) to train on (repeatable; default: the latest demos and/or "
+            "corrections store the method reads)."
+        ),
+    ] = None,
+    base: Annotated[
+        Path | None,
+        typer.Option(help="Base checkpoint for finetune methods (default: the latest base)."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Run/checkpoint directory (default: data/models/...).")
+    ] = None,
+    epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 30,
+    max_steps: Annotated[
+        int | None, typer.Option(help="Stop after this many optimiser steps.")
+    ] = None,
+    batch_size: Annotated[int, typer.Option(help="Samples per optimiser step.")] = 128,
+    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 3e-4,
+    seed: Annotated[int, typer.Option(help="Seeds weights, batch order and noise.")] = 0,
+    val_fraction: Annotated[
+        float, typer.Option(help="Share of episodes held out for validation.")
+    ] = 0.1,
+    kl_weight: Annotated[
+        float, typer.Option(help="finetune-kl: weight of the L2 toward the base's predictions.")
+    ] = 1.0,
+    threads: Annotated[
+        int, typer.Option(help="torch threads (2 only when the machine is otherwise idle).")
+    ] = 1,
+    resume: Annotated[
+        Path | None,
+        typer.Option(help="Continue the run in this directory from its last saved step."),
+    ] = None,
+    sampler: Annotated[
+        str, typer.Option(help="Residuals: uniform | around-onset | post-onset (denser after correction starts).")
+    ] = "post-onset",
+    sampler_weight: Annotated[float, typer.Option(help="Residuals: how much denser the window is.")] = 4.0,
+    sampler_window: Annotated[float, typer.Option(help="Residuals: dense window length [s].")] = 0.3,
+    strategy: Annotated[
+        str | None,
+        typer.Option(help="Residuals: decomposition zero-label | whole-episode (default: the paper's choice for the task)."),
+    ] = None,
+    head: Annotated[str, typer.Option(help="Residuals: action head mlp | gaussian | flow.")] = "mlp",
+    lookahead_ms: Annotated[
+        str, typer.Option(help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (estimated latency).")
+    ] = "auto",
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
+    json: Annotated[
+        bool, typer.Option("--json", help="Print machine-readable output only.")
+    ] = False,
+) -> None:
+    """Train a policy: progress bar with loss, keep-best checkpoint, loss curves, resumable."""
+    from crdagger.policies.checkpoint import CheckpointError
+    from crdagger.training.fit import FitConfig
+    from crdagger.training.methods import (
+        MethodNotImplementedError,
+        load_request,
+        resolve_request,
+    )
+    from crdagger.workspace import MissingStepError
+
+    try:
+        from crdagger.data.errors import StoreError
+    except ImportError:  # pragma: no cover - the store is part of the tree
+        StoreError = ValueError  # type: ignore[assignment,misc]
+
+    try:
+        if resume is not None:
+            # The directory given wins over the one recorded (the run may have been moved).
+            request = replace(load_request(resume), out_dir=resume.resolve())
+        else:
+            fit_cfg = FitConfig(
+                epochs=epochs,
+                max_steps=max_steps,
+                batch_size=batch_size,
+                lr=lr,
+                seed=seed,
+                val_fraction=val_fraction,
+                num_threads=threads,
+            )
+            options = residual_options(sampler, sampler_weight, sampler_window, strategy, head, lookahead_ms)
+            request = resolve_request(
+                method,
+                task=task,
+                data=data,
+                base=base,
+                out_dir=out,
+                fit=fit_cfg,
+                kl_weight=kl_weight,
+                options=options if method in ("compliant-residual", "residual") else {},
+            )
+        result = _tracked_train(request, resume is not None, json, no_track)
+    except MissingStepError as e:
+        fail(str(e))
+    except MethodNotImplementedError as e:
+        fail(str(e))
+    except (CheckpointError, StoreError, FileExistsError, ValueError) as e:
+        fail(str(e))
+    payload = result.to_json()
+    if json:
+        print_json(payload)
+        return
+    f = result.fit
+    console.print(
+        f"[bold green]trained[/] {result.method} for {result.task}: {f.steps} steps "
+        f"({f.steps_per_s:.1f}/s), best val loss "
+        f"{'n/a' if f.best_val_loss is None else f'{f.best_val_loss:.4f}'} at step {f.best_step}; "
+        f"{result.n_train_episodes}+{result.n_val_episodes} episodes, "
+        f"{result.n_parameters:,} parameters ({result.n_trainable:,} trained)"
+    )
+    console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
+
+
+def residual_options(sampler, weight, window, strategy, head, lookahead_ms) -> dict[str, Any]:
+    """Validated residual options for ``TrainRequest.options``."""
+    from crdagger.data.samplers import SamplerConfig
+    from crdagger.policies.residual import HEADS
+
+    SamplerConfig(kind=sampler, weight=weight, window_s=window)  # raises ValueError on bad input
+    if strategy not in (None, "zero-label", "whole-episode"):
+        raise ValueError(f"unknown strategy {strategy!r}; choose zero-label or whole-episode")
+    if head not in HEADS:
+        raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
+    if lookahead_ms != "auto":
+        try:
+            la = float(lookahead_ms)
+        except ValueError:
+            raise ValueError(f"--lookahead-ms must be a number or 'auto', got {lookahead_ms!r}") from None
+        if not la >= 0:
+            raise ValueError(f"--lookahead-ms must be >= 0, got {la}")
+        lookahead_ms = la
+    return {"sampler": sampler, "sampler_weight": weight, "sampler_window_s": window, "strategy": strategy, "head": head, "lookahead_ms": lookahead_ms}
+
+
+def _tracked_train(request, resume: bool, quiet: bool, no_track: bool):
+    """Run the method as an MLflow run: params, loss metrics, the checkpoint and its lineage."""
+    from crdagger.tracking import get_tracker
+    from crdagger.training.methods import train as run_train
+
+    tracker = get_tracker(no_track=no_track)
+    params = request.to_json()
+    with tracker.run(f"train-{request.method}-{request.task}", request.task, params=params, tags={"crdagger.step": "train", "crdagger.task": request.task}) as mlrun:
+        for p in request.data:
+            mlrun.log_dataset(str(p), _digest(p), p.name, context="training")
+        if request.base is not None:
+            mlrun.use_model(str(request.base))
+        callbacks = [_Metrics(mlrun)] + ([] if quiet else [_Progress(request.method, request.task)])
+        with callbacks[-1] if not quiet else _nullcontext():
+            result = run_train(request, callbacks, resume=resume)
+        mlrun.log_metrics({"best_val_loss": result.fit.best_val_loss or float("nan"), "steps_per_s": result.fit.steps_per_s})
+        mlrun.log_output("model", str(result.out_dir))
+        for f in ("config.json", "loss.csv", "loss.png"):
+            if (result.out_dir / f).is_file():
+                mlrun.log_artifact(result.out_dir / f, subdir="checkpoint")
+    return result
+
+
+def _digest(path: Path) -> str | None:
+    from crdagger.data.store import EpisodeStore
+
+    try:
+        return EpisodeStore.open(path).digest()
+    except Exception:
+        return None
+
+
+class _Metrics:
+    """Fit callback logging the loss curves to the run (batched by the tracker)."""
+
+    def __init__(self, run):
+        self.run = run
+
+    def on_start(self, info: dict[str, Any]) -> None:
+        return None
+
+    def on_step(self, step: int, metrics: dict[str, float]) -> None:
+        if step % 10 == 0:
+            self.run.log_metrics({"train_loss": metrics["loss"]}, step=step)
+
+    def on_eval(self, step: int, metrics: dict[str, float]) -> None:
+        self.run.log_metrics({k: v for k, v in metrics.items() if v == v}, step=step)
+
+    def on_checkpoint(self, step: int, path: Path) -> None:
+        return None
+
+    def on_end(self, result: Any) -> None:
+        return None
+
+
+class _nullcontext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+class _Progress:
+    """A rich progress bar on stderr (stdout stays clean) showing loss and validation loss."""
+
+    def __init__(self, method: str, task: str):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn(f"[bold]{method}[/] {task}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("loss {task.fields[loss]}  val {task.fields[val]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            transient=False,
+        )
+        self.task_id: Any = None
+
+    def __enter__(self) -> _Progress:
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.__exit__(*exc)  # type: ignore[arg-type]
+
+    def on_start(self, info: dict[str, Any]) -> None:
+        self.task_id = self.progress.add_task(
+            "train", total=info["total_steps"], completed=info["start_step"], loss="-", val="-"
+        )
+
+    def on_step(self, step: int, metrics: dict[str, float]) -> None:
+        if step % 5 == 0:
+            self.progress.update(self.task_id, completed=step, loss=f"{metrics['loss']:.4f}")
+
+    def on_eval(self, step: int, metrics: dict[str, float]) -> None:
+        v = metrics["val_loss"]
+        self.progress.update(self.task_id, completed=step, val="-" if v != v else f"{v:.4f}")
+
+    def on_checkpoint(self, step: int, path: Path) -> None:
+        return None
+
+    def on_end(self, result: Any) -> None:
+        self.progress.update(self.task_id, completed=result.steps)

@@ -1,0 +1,183 @@
+"""The runtime's handle on a trained diffusion base policy.
+
+::
+
+    policy = BasePolicy.load(ckpt_dir, expect_task="gear-insert", seed=0)
+    policy.reset()                                  # new episode: clear history, re-seed noise
+    hist = policy.observe(obs)                      # every 10 Hz observation (Do,) -> (To, Do)
+    poses = policy.act(hist)                        # (32, 4, 4) T_world_tcp
+    times = t_obs + policy.action_offsets_s         # (32,) [s] episode time of each pose
+    # execute poses[:policy.n_action_steps] (12 by default), then re-plan (about every 1.2 s)
+
+Frame ``j`` of a plan is for time ``t_obs + (j + 1) * action_dt_s``, where ``t_obs`` is the time
+of the newest observation in the history (the same convention as the training labels,
+:mod:`crdagger.training.datasets`). Poses are absolute, world (task) frame, rotation
+re-orthonormalised from the predicted 6-D rotation.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+
+import numpy as np
+import torch
+
+from crdagger import geometry
+from crdagger.policies.checkpoint import CheckpointInfo, load_policy, read_checkpoint
+from crdagger.policies.diffusion import DiffusionPolicy
+
+__all__ = ["BasePolicy", "ObsHistory"]
+
+
+class ObsHistory:
+    """The last ``n_steps`` observation frames, oldest first; before ``n_steps`` frames have
+    arrived the oldest is repeated (as the training samples are padded at an episode's start)."""
+
+    def __init__(self, n_steps: int, obs_dim: int):
+        self.n_steps, self.obs_dim = n_steps, obs_dim
+        self._frames: deque[np.ndarray] = deque(maxlen=n_steps)
+
+    def reset(self) -> None:
+        self._frames.clear()
+
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        """Add one frame ``(Do,)``; return the stacked history ``(To, Do)`` float32."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape != (self.obs_dim,):
+            raise ValueError(f"observation must be ({self.obs_dim},), got {obs.shape}")
+        if not self._frames:
+            self._frames.extend([obs] * self.n_steps)
+        else:
+            self._frames.append(obs)
+        return np.stack(self._frames)
+
+
+class BasePolicy:
+    """A :class:`DiffusionPolicy` for the runtime: numpy in, 4x4 poses out, seeded noise.
+
+    Args:
+        model: the trained network (its normalisers inside).
+        info: the checkpoint it came from (task, specs, lineage), if any.
+        seed: seeds the DDIM initial noise; :meth:`reset` re-seeds, so an episode is
+            reproducible.
+        num_inference_steps: DDIM steps (default: the model config's, 16).
+    """
+
+    def __init__(
+        self,
+        model: DiffusionPolicy,
+        info: CheckpointInfo | None = None,
+        seed: int = 0,
+        num_inference_steps: int | None = None,
+    ):
+        self.model = model.eval()
+        self.info = info
+        self.seed = seed
+        self.num_inference_steps = num_inference_steps
+        c = model.config
+        self.history = ObsHistory(c.n_obs_steps, c.obs_dim)
+        self._gen = torch.Generator().manual_seed(seed)
+
+    @classmethod
+    def load(
+        cls,
+        directory: str | os.PathLike[str],
+        *,
+        expect_task: str | None = None,
+        expect_obs_width: int | None = None,
+        seed: int = 0,
+        num_inference_steps: int | None = None,
+    ) -> BasePolicy:
+        model = load_policy(
+            directory,
+            expect_task=expect_task,
+            expect_obs_width=expect_obs_width,
+            expect_kind="diffusion",
+        )
+        return cls(model, read_checkpoint(directory), seed, num_inference_steps)  # type: ignore[arg-type]
+
+    # -- facts the runtime needs ------------------------------------------------------------
+    @property
+    def task(self) -> str | None:
+        return None if self.info is None else self.info.task
+
+    @property
+    def n_obs_steps(self) -> int:
+        return self.model.config.n_obs_steps
+
+    @property
+    def obs_dim(self) -> int:
+        return self.model.config.obs_dim
+
+    @property
+    def horizon(self) -> int:
+        return self.model.config.horizon
+
+    @property
+    def action_dt_s(self) -> float:
+        return self.model.config.action_dt_s
+
+    @property
+    def n_action_steps(self) -> int:
+        """Poses to execute before re-planning (config default 12, as the authors)."""
+        return self.model.config.n_action_steps
+
+    @property
+    def action_offsets_s(self) -> np.ndarray:
+        """``(Ta,)`` time of each planned pose after the newest observation [s]."""
+        return self.action_dt_s * np.arange(1, self.horizon + 1)
+
+    # -- episode -------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: clear the observation history and re-seed the sampler noise."""
+        if seed is not None:
+            self.seed = seed
+        self.history.reset()
+        self._gen.manual_seed(self.seed)
+
+    def observe(self, obs: np.ndarray) -> np.ndarray:
+        """Push one observation ``(Do,)``; returns the stacked history ``(To, Do)``."""
+        return self.history.push(obs)
+
+    # -- inference -----------------------------------------------------------------------------
+    def _as_batch(self, obs_history: np.ndarray) -> tuple[torch.Tensor, bool]:
+        x = np.asarray(obs_history, dtype=np.float32)
+        single = x.ndim == 2
+        x = x[None] if single else x
+        if x.ndim != 3 or x.shape[1:] != (self.n_obs_steps, self.obs_dim):
+            raise ValueError(
+                f"obs_history must be ({self.n_obs_steps}, {self.obs_dim}) or (B, "
+                f"{self.n_obs_steps}, {self.obs_dim}), got {np.shape(obs_history)}"
+            )
+        if not np.all(np.isfinite(x)):
+            raise ValueError("obs_history contains NaN or inf")
+        return torch.from_numpy(x), single
+
+    def act_pose9(self, obs_history: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """``(To, Do)`` -> ``(Ta, 9)`` pose9 plan (or batched ``(B, To, Do)`` -> ``(B, Ta, 9)``).
+
+        ``noise`` ``([B,] Ta, 9)`` fixes the DDIM start; otherwise it is drawn from the policy's
+        seeded generator."""
+        obs, single = self._as_batch(obs_history)
+        z = None
+        if noise is not None:
+            z = torch.as_tensor(np.asarray(noise, dtype=np.float32))
+            z = z[None] if single else z
+        out = self.model.sample(
+            obs, noise=z, generator=self._gen, num_inference_steps=self.num_inference_steps
+        )
+        a = out.double().numpy()
+        return a[0] if single else a
+
+    def act(self, obs_history: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """``(To, Do)`` -> ``(Ta, 4, 4)`` planned ``T_world_tcp`` (batched: ``(B, Ta, 4, 4)``)."""
+        return geometry.pose9_to_matrix(self.act_pose9(obs_history, noise))
+
+    def encode(self, obs_history: np.ndarray) -> np.ndarray:
+        """Observation embedding ``(To, Do) -> (E,)`` (batched ``(B, E)``), as the residual
+        sees it."""
+        obs, single = self._as_batch(obs_history)
+        with torch.no_grad():
+            e = self.model.encode(obs).numpy()
+        return e[0] if single else e

@@ -1,0 +1,551 @@
+"""Update methods: what ``crdagger train --method M`` does. One registry, one fit loop.
+
+A :class:`Method` resolves nothing itself: :func:`resolve_request` fills the defaults from the
+workspace (latest stores of the kinds the method reads, the latest base model) and
+:func:`train` runs the method. Methods registered here:
+
+``base``
+    the diffusion policy from scratch on expert demos (``correction_mode`` expert), labels
+    ``pose_ref``.
+``retrain``
+    from scratch on demos + corrections: demo labels ``pose_ref``; correction episodes
+    (delta / takeover / whole-episode) labelled with the *corrected robot pose* ``pose_meas``
+    (see :mod:`crdagger.training.datasets`), observe-then-collect (offline) demos ``pose_ref``.
+``finetune``
+    from a base checkpoint on correction data only, observation encoder frozen (its normaliser
+    statistics too: the finetuned policy sees inputs exactly as the base did).
+``finetune-kl``
+    ``finetune`` plus ``kl_weight * ||eps_theta(x_k, k, o) - eps_base(x_k, k, o)||^2`` on the same
+    noisy inputs: for diffusion models the KL between the finetuned and the base policy's
+    reverse-process Gaussians at each step is, up to a per-step constant, this L2 between their
+    noise predictions (DPOK, Fan et al. 2023, eq. 9), so it keeps the finetuned policy's
+    predictions near the base's where the corrections say nothing.
+``compliant-residual``, ``residual``
+    registered placeholders for issue 7 (they raise :class:`MethodNotImplementedError`).
+
+Adding a method: ``register_method(Method(name=..., summary=..., data_kinds=(...),
+needs_base=..., run=fn))`` where ``fn(request, callbacks) -> TrainResult``; build data with
+:mod:`crdagger.training.datasets` (or your own ``BatchSource``), call
+:func:`crdagger.training.fit.fit`, and write the checkpoint with
+:func:`crdagger.policies.checkpoint.save_policy`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crdagger import workspace
+from crdagger.training.fit import FitCallback, FitConfig, FitResult
+
+__all__ = [
+    "METHODS",
+    "Method",
+    "MethodNotImplementedError",
+    "TrainRequest",
+    "TrainResult",
+    "get_method",
+    "load_request",
+    "register_method",
+    "resolve_request",
+    "train",
+]
+
+REQUEST_FILE = "train_request.json"
+
+
+class MethodNotImplementedError(NotImplementedError):
+    """A registered method whose implementation has not landed yet."""
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """Everything one ``crdagger train`` run needs (saved as ``train_request.json``).
+
+    Attributes:
+        method: a registered method name.
+        task: the task every store and the base checkpoint must be for.
+        data: episode stores to train on.
+        out_dir: the run / checkpoint directory.
+        base: base checkpoint directory (finetune, finetune-kl, the residuals).
+        fit: optimisation settings.
+        model: overrides of :class:`~crdagger.policies.diffusion.DiffusionConfig` fields for
+            methods that build a new network (``down_dims``, ``embed_dim``, ...).
+        kl_weight: weight of the finetune-kl regulariser.
+        correction_label: robot column labelling correction episodes (``pose_meas``: the
+            corrected robot pose; or ``pose_cmd``).
+        options: method-specific extras (the residual's sampler, strategy, head, ...).
+    """
+
+    method: str
+    task: str
+    data: tuple[Path, ...]
+    out_dir: Path
+    base: Path | None = None
+    fit: FitConfig = field(default_factory=FitConfig)
+    model: dict[str, Any] = field(default_factory=dict)
+    kl_weight: float = 1.0
+    correction_label: str = "pose_meas"
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        if self.base is not None:
+            object.__setattr__(self, "base", Path(self.base))
+        if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
+            raise ValueError(f"kl_weight must be >= 0, got {self.kl_weight}")
+        if self.correction_label not in ("pose_meas", "pose_cmd"):
+            raise ValueError("correction_label must be pose_meas or pose_cmd")
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["data"] = [str(p) for p in self.data]
+        d["out_dir"] = str(self.out_dir)
+        d["base"] = None if self.base is None else str(self.base)
+        d["fit"] = self.fit.to_json()
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainRequest:
+        d = dict(d)
+        d["fit"] = FitConfig.from_json(d["fit"])
+        return cls(**d)
+
+
+@dataclass
+class TrainResult:
+    """What a method produced: the checkpoint directory and the numbers worth reporting."""
+
+    method: str
+    task: str
+    out_dir: Path
+    fit: FitResult
+    n_train_samples: int
+    n_val_samples: int
+    n_train_episodes: int
+    n_val_episodes: int
+    n_parameters: int
+    n_trainable: int
+    data: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        fit = self.fit.to_json()
+        fit.pop("history", None)
+        return {
+            "method": self.method,
+            "task": self.task,
+            "checkpoint": str(self.out_dir),
+            "n_train_samples": self.n_train_samples,
+            "n_val_samples": self.n_val_samples,
+            "n_train_episodes": self.n_train_episodes,
+            "n_val_episodes": self.n_val_episodes,
+            "n_parameters": self.n_parameters,
+            "n_trainable": self.n_trainable,
+            "fit": fit,
+            "data": [{k: v for k, v in d.items() if k != "episodes"} for d in self.data],
+        }
+
+
+RunFn = Callable[[TrainRequest, Sequence[FitCallback]], TrainResult]
+
+
+@dataclass(frozen=True)
+class Method:
+    """A registered update method.
+
+    Attributes:
+        name: the ``--method`` value.
+        summary: one line for ``--help`` and errors.
+        data_kinds: store kinds read by default (``workspace.latest_store(task, kind)``).
+        needs_base: needs a base checkpoint (default ``workspace.latest_model(task, "base")``).
+        run: ``run(request, callbacks) -> TrainResult``.
+        implemented: ``False`` for a registered placeholder (refused before inputs resolve).
+    """
+
+    name: str
+    summary: str
+    data_kinds: tuple[str, ...]
+    needs_base: bool
+    run: RunFn
+    implemented: bool = True
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register_method(method: Method) -> Method:
+    """Add (or replace) a method in the registry."""
+    METHODS[method.name] = method
+    return method
+
+
+def get_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; methods: {', '.join(METHODS)}") from None
+
+
+def resolve_request(
+    method: str,
+    *,
+    task: str | None = None,
+    data: Sequence[str | os.PathLike[str]] | None = None,
+    base: str | os.PathLike[str] | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    **kwargs: Any,
+) -> TrainRequest:
+    """Fill in the workspace defaults; raises :class:`~crdagger.workspace.MissingStepError`
+    naming the step to run when an input does not exist yet."""
+    m = get_method(method)
+    if not m.implemented:
+        raise MethodNotImplementedError(_not_yet_message(method))
+    task = task or workspace.default_task()
+    if data:
+        paths = tuple(Path(p).resolve() for p in data)
+        for p in paths:
+            if not p.exists():
+                raise workspace.MissingStepError(
+                    f"data store {p} does not exist; make one with "
+                    f"`{workspace.how_to_make(m.data_kinds[0], task)}`"
+                )
+    else:
+        paths = tuple(workspace.latest_store(task, kind) for kind in m.data_kinds)
+    base_path = None
+    if m.needs_base:
+        base_path = Path(base).resolve() if base else workspace.latest_model(task, "base")
+        if not base_path.exists():
+            raise workspace.MissingStepError(
+                f"base checkpoint {base_path} does not exist; run "
+                f"`{workspace.how_to_make('base', task)}` first"
+            )
+    out = Path(out_dir).resolve() if out_dir else workspace.new_model_dir(task, method)
+    return TrainRequest(method=method, task=task, data=paths, out_dir=out, base=base_path, **kwargs)
+
+
+def load_request(run_dir: str | os.PathLike[str]) -> TrainRequest:
+    """The request a run was started with (for ``crdagger train --resume DIR``)."""
+    f = Path(run_dir) / REQUEST_FILE
+    if not f.is_file():
+        raise workspace.MissingStepError(
+            f"{run_dir} is not a training run directory (no {REQUEST_FILE}); start one with "
+            "`crdagger train`"
+        )
+    return TrainRequest.from_json(json.loads(f.read_text()))
+
+
+def train(
+    request: TrainRequest, callbacks: Sequence[FitCallback] = (), *, resume: bool = False
+) -> TrainResult:
+    """Run ``request.method``. ``resume=True`` continues the run in ``request.out_dir``."""
+    m = get_method(request.method)
+    out = request.out_dir
+    f = out / REQUEST_FILE
+    if resume:
+        if not f.is_file():
+            raise workspace.MissingStepError(f"nothing to resume in {out} (no {REQUEST_FILE})")
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise FileExistsError(f"{out} exists and is not empty; pass --resume to continue it")
+    out.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps(request.to_json(), indent=2) + "\n")
+    return m.run(replace(request, options={**request.options, "_resume": resume}), callbacks)
+
+
+# ---------------------------------------------------------------------------------------------
+# diffusion-policy methods
+
+
+def _open_stores(request: TrainRequest) -> list[Any]:
+    from crdagger.data.store import EpisodeStore
+
+    stores = []
+    for p in request.data:
+        s = EpisodeStore.open(p)
+        if s.task != request.task:
+            raise ValueError(f"store {p} holds task {s.task!r}, not {request.task!r}")
+        stores.append(s)
+    widths = {s.obs_width for s in stores}
+    if None in widths:
+        bad = [str(s.path) for s in stores if s.obs_width is None]
+        raise ValueError(f"stores without observations (obs stream): {', '.join(bad)}")
+    if len(widths) > 1:
+        raise ValueError(f"stores disagree on the observation width: {sorted(widths)}")
+    return stores
+
+
+def _select(stores: Sequence[Any], modes: frozenset[str], correction_label: str) -> list[list[Any]]:
+    """Episode items per group (demos, corrections), each to be split by episode separately."""
+    from crdagger.training.datasets import DEMO_MODES, EpisodeItem, label_column_for
+
+    demos, corrections = [], []
+    for s in stores:
+        for i in s.episode_ids:
+            mode = s.meta(i).correction_mode
+            if mode not in modes:
+                continue
+            label = label_column_for(mode, correction_label)
+            item = EpisodeItem(s, i, label)  # type: ignore[arg-type]
+            (demos if mode in DEMO_MODES else corrections).append(item)
+    return [g for g in (demos, corrections) if g]
+
+
+def _obs_rate_hz(store: Any) -> float | None:
+    for i in store.episode_ids[:1]:
+        t = store.read(i, "obs", ["t"])["t"]
+        if len(t) > 1:
+            return float(round(1.0 / np.median(np.diff(t)), 3))
+    return None
+
+
+def _diffusion_run(
+    request: TrainRequest,
+    callbacks: Sequence[FitCallback],
+    *,
+    modes: frozenset[str],
+    from_base: bool,
+    kl: bool,
+) -> TrainResult:
+    import torch
+
+    from crdagger.policies.checkpoint import load_policy, read_checkpoint, save_policy
+    from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+    from crdagger.training.datasets import (
+        BaseDataset,
+        SampleConfig,
+        obs_spec_of,
+        split_episodes,
+        store_identity,
+    )
+    from crdagger.training.fit import fit
+
+    cfg = request.fit
+    torch.set_num_threads(cfg.num_threads)
+    stores = _open_stores(request)
+    width = stores[0].obs_width
+    groups = _select(stores, modes, request.correction_label)
+    if not groups:
+        wanted = ", ".join(sorted(modes))
+        raise ValueError(
+            f"no training episodes for --method {request.method} in "
+            f"{', '.join(map(str, request.data))} (it uses correction modes: {wanted})"
+        )
+    train_items, val_items = [], []
+    for g in groups:
+        tr, va = split_episodes(g, cfg.val_fraction, cfg.seed)
+        train_items += tr
+        val_items += va
+
+    base_model: DiffusionPolicy | None = None
+    base_info = None
+    if from_base:
+        assert request.base is not None
+        base_model = load_policy(
+            request.base, expect_task=request.task, expect_obs_width=width, expect_kind="diffusion"
+        )  # type: ignore[assignment]
+        base_info = read_checkpoint(request.base)
+        mcfg = base_model.config
+        if request.model:
+            raise ValueError("model overrides cannot be combined with a base checkpoint")
+    else:
+        mcfg = DiffusionConfig(obs_dim=width, **request.model)
+    scfg = SampleConfig(mcfg.n_obs_steps, mcfg.horizon, mcfg.action_dt_s)
+    train_ds = BaseDataset(train_items, scfg)
+    val_ds = BaseDataset(val_items, scfg) if val_items else None
+
+    torch.manual_seed(cfg.seed)  # initial weights
+    if base_model is not None:
+        model = DiffusionPolicy(mcfg)
+        model.load_state_dict(base_model.state_dict())
+        model.freeze_encoder()
+        for p in base_model.parameters():
+            p.requires_grad_(False)
+    else:
+        model = DiffusionPolicy(mcfg)
+        model.fit_normalizers(train_ds.all_obs(), train_ds.all_actions())
+
+    loss_fn = None
+    if kl:
+        assert base_model is not None
+        loss_fn = _KLRegularisedLoss(base_model, request.kl_weight)
+
+    data_ids = []
+    for s in stores:
+        used = sorted({it.episode for it in (*train_items, *val_items) if it.source is s})
+        ident = store_identity(s, used)
+        ident["labels"] = sorted({it.label for it in (*train_items, *val_items) if it.source is s})
+        ident["val_episodes"] = sorted(it.episode for it in val_items if it.source is s)
+        data_ids.append(ident)
+    obs_spec = obs_spec_of(stores[0], mcfg.n_obs_steps, _obs_rate_hz(stores[0]))
+    action_spec = {
+        "fields": [["tcp_pose9", 9]],
+        "width": mcfg.action_dim,
+        "horizon": mcfg.horizon,
+        "dt_s": mcfg.action_dt_s,
+        "frame": "world",
+        "meaning": "absolute T_world_tcp as pose9 (position + first two rows of R); frame j is "
+        "for t_obs + (j + 1) * dt_s",
+    }
+    lineage = None
+    if base_info is not None:
+        lineage = {
+            "path": str(base_info.path.resolve()),
+            "method": base_info.method,
+            "data": [{k: v for k, v in d.items() if k != "episodes"} for d in base_info.data],
+        }
+
+    def save_model(m: torch.nn.Module, out: Path, summary: dict[str, Any]) -> None:
+        save_policy(
+            out,
+            m,
+            kind="diffusion",
+            model_config=mcfg,
+            task=request.task,
+            obs_spec=obs_spec,
+            action_spec=action_spec,
+            method=request.method,
+            seed=cfg.seed,
+            data=data_ids,
+            extra={
+                "fit": cfg.to_json(),
+                "summary": summary,
+                "base": lineage,
+                "kl_weight": request.kl_weight if kl else None,
+                "correction_label": request.correction_label,
+            },
+        )
+
+    result = fit(
+        model,
+        train_ds,
+        val_ds,
+        cfg,
+        request.out_dir,
+        save_model=save_model,
+        loss_fn=loss_fn,
+        callbacks=callbacks,
+        resume=bool(request.options.get("_resume")),
+    )
+    return TrainResult(
+        method=request.method,
+        task=request.task,
+        out_dir=request.out_dir,
+        fit=result,
+        n_train_samples=len(train_ds),
+        n_val_samples=0 if val_ds is None else len(val_ds),
+        n_train_episodes=len(train_items),
+        n_val_episodes=len(val_items),
+        n_parameters=model.n_parameters(),
+        n_trainable=model.n_parameters(trainable_only=True),
+        data=data_ids,
+    )
+
+
+class _KLRegularisedLoss:
+    """DDPM loss + ``w * MSE(eps_theta, eps_base)`` on the same noisy batch (see module doc)."""
+
+    def __init__(self, base: Any, weight: float):
+        self.base, self.weight = base.eval(), weight
+
+    def __call__(
+        self, model: Any, batch: dict[str, Any], generator: Any
+    ) -> tuple[Any, dict[str, float]]:
+        import torch
+        from torch.nn import functional as F
+
+        nb = model.noisy_batch(batch, generator)
+        eps = model.predict_noise(nb.x_k, nb.k, model.encoder(nb.obs))
+        with torch.no_grad():
+            eps_base = self.base.predict_noise(nb.x_k, nb.k, self.base.encoder(nb.obs))
+        diffusion = F.mse_loss(eps, nb.noise)
+        kl = F.mse_loss(eps, eps_base)
+        loss = diffusion + self.weight * kl
+        return loss, {"diffusion_loss": float(diffusion.detach()), "kl_loss": float(kl.detach())}
+
+
+_ALL_TRAINING_MODES = frozenset({"expert", "offline", "delta", "takeover", "whole-episode"})
+_CORRECTION_DATA_MODES = frozenset({"offline", "delta", "takeover", "whole-episode"})
+
+
+def _not_yet_message(name: str) -> str:
+    ready = ", ".join(n for n, m in METHODS.items() if m.implemented)
+    return f"method {name!r} is not implemented yet (issue 7); available now: {ready}"
+
+
+def _not_yet(name: str) -> RunFn:
+    def run(request: TrainRequest, callbacks: Sequence[FitCallback]) -> TrainResult:
+        raise MethodNotImplementedError(_not_yet_message(name))
+
+    return run
+
+
+register_method(
+    Method(
+        "base",
+        "diffusion policy from scratch on expert demos",
+        ("demos",),
+        False,
+        lambda r, cb: _diffusion_run(r, cb, modes=frozenset({"expert"}), from_base=False, kl=False),
+    )
+)
+register_method(
+    Method(
+        "retrain",
+        "diffusion policy from scratch on demos + corrections (corrected robot pose labels)",
+        ("demos", "corrections"),
+        False,
+        lambda r, cb: _diffusion_run(r, cb, modes=_ALL_TRAINING_MODES, from_base=False, kl=False),
+    )
+)
+register_method(
+    Method(
+        "finetune",
+        "finetune the base policy on corrections only, observation encoder frozen",
+        ("corrections",),
+        True,
+        lambda r, cb: _diffusion_run(r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=False),
+    )
+)
+register_method(
+    Method(
+        "finetune-kl",
+        "finetune with an L2 penalty toward the base policy's noise predictions (DPOK)",
+        ("corrections",),
+        True,
+        lambda r, cb: _diffusion_run(r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=True),
+    )
+)
+
+
+def _residual_run(request: TrainRequest, callbacks: Sequence[FitCallback]) -> TrainResult:
+    from crdagger.training.residual import run_residual_method
+
+    return run_residual_method(request, callbacks)
+
+
+register_method(
+    Method(
+        "compliant-residual",
+        "the compliant residual policy: force in, wrench out, on corrections only (the paper's)",
+        ("corrections",),
+        True,
+        _residual_run,
+    )
+)
+register_method(
+    Method(
+        "residual",
+        "the residual policy without force in or out (the paper's ablation)",
+        ("corrections",),
+        True,
+        _residual_run,
+    )
+)

@@ -1,0 +1,174 @@
+"""Training samples for the (compliant) residual from decomposed correction stores.
+
+One sample per residual query (every 20 ms = 10 robot rows) on frames the decomposition marked
+``train``. Inputs are built exactly as :class:`crdagger.runtime.stack.PolicyStack` builds them
+at deployment (same rows, same strides, same reference), so what the network sees in training
+is what it sees when running:
+
+- ``embedding`` ``(E,)``: the frozen base encoder on the observation history at the latest
+  observation at or before the query (histories padded by repeating the first frame);
+- ``poses`` ``(P, 9)``: measured TCP poses at the query and P-1 earlier queries, relative to
+  the base reference at the query (pose9 of ``inv(T_base) @ T_meas``);
+- ``wrench`` ``(32, 6)``: the contact wrench every 4th row, ending at the last row ≤ the query
+  that is a multiple of 4 (the stack samples its force ring on those ticks);
+- ``actions`` ``(5, 15)``: the labels (delta pose9, smoothed contact wrench) at the 5 frame
+  times ``query + (k + 1) · 20 ms``; ``(5, 9)`` without force.
+
+``T_base`` is the reference the labels were made against: ``robot/pose_ref`` for data
+collected without a residual, the interpolated ``base_commands`` otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from crdagger import geometry
+from crdagger.data.samplers import SamplerConfig, sample_weights
+
+ROBOT_FIELDS = ("t", "pose_meas", "pose_ref", "wrench_contact")
+LABEL_FIELDS = ("delta_pose9", "wrench", "train")
+
+
+class ResidualDataError(ValueError):
+    """The data cannot train a residual (no labels, no corrections, wrong task, ...)."""
+
+
+@dataclass
+class ResidualDataConfig:
+    use_force: bool = True
+    horizon: int = 5
+    pose_history: int = 3
+    force_window: int = 32
+    rows_per_query: int = 10
+    """500 Hz rows per residual period (20 ms)."""
+    wrench_stride: int = 4
+    pose_history_stride: int = 1
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+
+
+@dataclass
+class ResidualData:
+    embedding: torch.Tensor
+    poses: torch.Tensor
+    wrench: torch.Tensor | None
+    actions: torch.Tensor
+    episode: np.ndarray
+    """Global episode id of each sample (store index * 1e6 + episode), for the split."""
+    times_s: np.ndarray
+    weights: np.ndarray
+    n_nan_masked: int = 0
+    sources: list[dict] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def subset(self, idx: np.ndarray) -> ResidualData:
+        t = torch.as_tensor(idx)
+        return ResidualData(
+            self.embedding[t], self.poses[t], None if self.wrench is None else self.wrench[t], self.actions[t],
+            self.episode[idx], self.times_s[idx], self.weights[idx], self.n_nan_masked, self.sources,
+        )
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        out = {"embedding": self.embedding, "poses": self.poses, "actions": self.actions}
+        if self.wrench is not None:
+            out["wrench"] = self.wrench
+        return out
+
+
+def _base_poses(store, i: int, t: np.ndarray, pose_ref: np.ndarray, reference: str) -> np.ndarray:
+    if reference == "base_commands":
+        from crdagger.data.decompose import base_reference
+
+        b = store.read(i, "base_commands")
+        return base_reference(t, b["t"], b["poses"], b["pose_t"])
+    return geometry.pose7_to_matrix(pose_ref)
+
+
+def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> ResidualData:
+    """Samples from every ``train`` query frame of every store (see the module docstring).
+
+    ``base``: a :class:`crdagger.policies.base.BasePolicy` (its encoder gives the embedding).
+    Raises :class:`ResidualDataError` naming the store when labels or corrections are missing.
+    """
+    emb, poses, wrench, actions, ep_ids, times, onsets = [], [], [], [], [], [], {}
+    n_nan = 0
+    sources = []
+    for s_idx, store in enumerate(stores):
+        if store.task != task:
+            raise ResidualDataError(f"store {store.path} holds task {store.task!r}, not {task!r}")
+        if not store.has_labels():
+            raise ResidualDataError(f"store {store.path} has no labels: run `crdagger decompose {store.path}` first")
+        info = store.labels_info() or {}
+        reference = (info.get("config") or {}).get("reference", "pose_ref")
+        n_before = len(actions)
+        used = []
+        for i in store.episode_ids:
+            try:
+                lab = store.read(i, "labels", LABEL_FIELDS)
+            except Exception:  # episodes added after decomposition have no labels
+                continue
+            q = np.arange(0, len(lab["train"]), cfg.rows_per_query)
+            q = q[lab["train"][q] == 1]
+            if len(q) == 0:
+                continue
+            rob = store.read(i, "robot", ROBOT_FIELDS)
+            obs = store.read(i, "obs")
+            n = len(rob["t"])
+            T_meas = geometry.pose7_to_matrix(rob["pose_meas"])
+            T_base = _base_poses(store, i, rob["t"], rob["pose_ref"], reference)
+            # Inputs at the query rows.
+            hist_rows = q[:, None] - cfg.rows_per_query * cfg.pose_history_stride * np.arange(cfg.pose_history)[::-1][None]
+            hist_rows = np.clip(hist_rows, 0, n - 1)
+            rel = np.einsum("qij,qhjk->qhik", geometry.invert(T_base[q]), T_meas[hist_rows])
+            poses.append(geometry.matrix_to_pose9(rel))
+            if cfg.use_force:
+                last = q - q % cfg.wrench_stride
+                w_rows = np.clip(last[:, None] - cfg.wrench_stride * np.arange(cfg.force_window)[::-1][None], 0, n - 1)
+                wrench.append(rob["wrench_contact"][w_rows])
+            # Embeddings from the obs history at each query.
+            j = np.searchsorted(obs["t"], rob["t"][q], side="right") - 1
+            j = np.clip(j, 0, len(obs["t"]) - 1)
+            To = base.n_obs_steps
+            h_rows = np.clip(j[:, None] - np.arange(To)[::-1][None], 0, None)
+            emb.append(base.encode(obs["obs"][h_rows].astype(np.float32)))
+            # Labels at the 5 frame times.
+            a_rows = np.clip(q[:, None] + cfg.rows_per_query * (np.arange(cfg.horizon)[None] + 1), 0, n - 1)
+            a = lab["delta_pose9"][a_rows]
+            if cfg.use_force:
+                a = np.concatenate([a, lab["wrench"][a_rows]], axis=-1)
+            actions.append(a)
+            gid = s_idx * 1_000_000 + i
+            ep_ids.append(np.full(len(q), gid))
+            times.append(rob["t"][q])
+            onsets[gid] = np.asarray(store.label_attrs(i).get("onset_t", []), dtype=float)
+            used.append(i)
+        if len(actions) == n_before:
+            raise ResidualDataError(
+                f"store {store.path} has no correction frames to train on: collect corrections "
+                f"with `crdagger collect --mode delta --task {task}` (and `crdagger decompose`)"
+            )
+        sources.append({"path": str(store.path), "episodes": used, "reference": reference})
+    P = np.concatenate(poses).astype(np.float32)
+    A = np.concatenate(actions).astype(np.float32)
+    E = np.concatenate(emb).astype(np.float32)
+    ep = np.concatenate(ep_ids)
+    t = np.concatenate(times)
+    W = np.concatenate(wrench).astype(np.float32) if cfg.use_force else None
+    keep = np.isfinite(P).all(axis=(1, 2)) & np.isfinite(A).all(axis=(1, 2))
+    if W is not None:
+        keep &= np.isfinite(W).all(axis=(1, 2))
+    n_nan = int((~keep).sum())
+    if n_nan:
+        P, A, E, ep, t = P[keep], A[keep], E[keep], ep[keep], t[keep]
+        W = W[keep] if W is not None else None
+    if len(A) == 0:
+        raise ResidualDataError("every correction frame had non-finite inputs or labels")
+    weights = sample_weights(t, ep, onsets, cfg.sampler)
+    return ResidualData(
+        torch.from_numpy(E), torch.from_numpy(P), None if W is None else torch.from_numpy(W), torch.from_numpy(A),
+        ep, t, weights, n_nan, sources,
+    )

@@ -1,0 +1,144 @@
+"""``crdagger train`` end to end on tiny synthetic stores, and its errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crdagger.cli.main import app
+from crdagger.policies.base import BasePolicy
+from crdagger.policies.checkpoint import read_checkpoint
+
+runner = CliRunner()
+FAST = ["--max-steps", "2", "--batch-size", "16", "--threads", "1"]
+
+
+@pytest.fixture
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    return tmp_path
+
+
+def _stores(home, make_store):
+    d = home / "data" / "stores" / "synthetic"
+    demos = make_store(d / "demos-20250101T000000000000Z.zarr", n=4)
+    corr = make_store(
+        d / "corrections-20250101T000000000000Z.zarr", n=3, mode="delta", offset_m=(0, 0, 0.01)
+    )
+    return demos, corr
+
+
+def _flat(text: str) -> str:
+    """rich wraps long error lines; compare on single-spaced text."""
+    return " ".join(text.split())
+
+
+def _train(*args):
+    r = runner.invoke(app, ["train", *args, *FAST, "--json"])
+    assert r.exit_code == 0, r.output
+    return json.loads(r.stdout)
+
+
+def test_base_then_finetune_kl_retrain_from_workspace_defaults(home, make_store):
+    demos, corr = _stores(home, make_store)
+    base = _train("--method", "base", "--task", "synthetic")
+    ckpt = base["checkpoint"]
+    info = read_checkpoint(ckpt)
+    assert info.method == "base" and info.task == "synthetic" and info.obs_width == 5
+    assert info.data[0]["path"] == str(demos.resolve()) and info.data[0]["digest"]
+    assert base["n_train_episodes"] + base["n_val_episodes"] == 4
+    assert base["n_parameters"] == base["n_trainable"]
+    plan = BasePolicy.load(ckpt, expect_task="synthetic").act(np.zeros((2, 5)))
+    assert plan.shape == (32, 4, 4) and np.isfinite(plan).all()
+
+    kl = _train("--method", "finetune-kl", "--kl-weight", "0.5")  # latest base + corrections
+    assert kl["n_trainable"] < kl["n_parameters"]  # encoder frozen
+    info = read_checkpoint(kl["checkpoint"])
+    assert info.raw["base"]["path"] == str(read_checkpoint(ckpt).path.resolve())
+    assert info.raw["kl_weight"] == 0.5 and info.data[0]["labels"] == ["pose_meas"]
+
+    re = _train("--method", "retrain", "--data", str(demos), "--data", str(corr))
+    assert re["n_train_episodes"] + re["n_val_episodes"] == 7
+    assert {d["labels"][0] for d in re["data"]} == {"pose_ref", "pose_meas"}
+
+
+def test_resume_continues_a_run(home, make_store):
+    _stores(home, make_store)
+    out = home / "run"
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "--method",
+            "base",
+            "--task",
+            "synthetic",
+            "--out",
+            str(out),
+            "--epochs",
+            "2",
+            "--batch-size",
+            "16",
+            "--threads",
+            "1",
+            "--json",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    first = json.loads(r.stdout)["fit"]
+    again = json.loads(runner.invoke(app, ["train", "--resume", str(out), "--json"]).stdout)["fit"]
+    assert again["start_step"] == first["steps"] == again["steps"]  # already complete
+    r = runner.invoke(app, ["train", "--method", "base", "--task", "synthetic", "--out", str(out)])
+    assert r.exit_code == 2 and "--resume" in _flat(r.output)
+
+
+def test_progress_bar_and_summary_without_json(home, make_store):
+    _stores(home, make_store)
+    r = runner.invoke(app, ["train", "--method", "base", "--task", "synthetic", *FAST])
+    assert r.exit_code == 0, r.output
+    assert "trained base for synthetic" in r.output and "checkpoint:" in r.output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["--method", "base", "--task", "gear-insert"],
+            "crdagger collect --mode expert --task gear-insert",
+        ),
+        (
+            ["--method", "finetune", "--task", "synthetic"],
+            "crdagger train --method base --task synthetic",
+        ),
+        (["--method", "base", "--task", "synthetic", "--data", "nowhere.zarr"], "does not exist"),
+        (
+            ["--method", "compliant-residual", "--task", "synthetic"],
+            "not implemented yet (issue 7)",
+        ),
+        (["--method", "dance", "--task", "synthetic"], "unknown method 'dance'"),
+        (["--resume", "nowhere"], "not a training run directory"),
+    ],
+)
+def test_missing_inputs_name_the_step_to_run(home, make_store, args, message):
+    d = home / "data" / "stores" / "synthetic"
+    make_store(d / "corrections-20250101T000000000000Z.zarr", n=2, mode="delta")
+    r = runner.invoke(app, ["train", *args])
+    assert r.exit_code == 2, r.output
+    assert message in _flat(r.output), r.output
+    assert "Traceback" not in r.output
+
+
+def test_wrong_task_or_no_demos_is_a_clear_error(home, make_store):
+    book = make_store(home / "book.zarr", n=2, task="book-flip")
+    r = runner.invoke(
+        app, ["train", "--method", "base", "--task", "synthetic", "--data", str(book)]
+    )
+    assert r.exit_code == 2 and "holds task 'book-flip', not 'synthetic'" in _flat(r.output)
+    corr = make_store(home / "c.zarr", n=2, mode="delta")
+    r = runner.invoke(
+        app, ["train", "--method", "base", "--task", "synthetic", "--data", str(corr)]
+    )
+    assert r.exit_code == 2 and "no training episodes for --method base" in _flat(r.output)
