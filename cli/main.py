@@ -7,7 +7,19 @@ from __future__ import annotations
 
 import typer
 
-from crdagger.cli import collect, control, data, decompose, evaluate, report, runs, tasks, train
+from crdagger.cli import (
+    collect,
+    control,
+    dagger,
+    data,
+    decompose,
+    evaluate,
+    pipeline,
+    report,
+    runs,
+    tasks,
+    train,
+)
 
 app = typer.Typer(
     name="crdagger",
@@ -17,16 +29,19 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-app.add_typer(control.app, name="control")
-app.add_typer(data.app, name="data")
+# The lifecycle, in order, then the tools around it.
+app.command("collect")(collect.collect)
 app.command("decompose")(decompose.decompose)
 app.command("train")(train.train)
 app.command("eval")(evaluate.eval_command)
-app.add_typer(tasks.app, name="tasks")
-app.command("collect")(collect.collect)
-app.add_typer(runs.app, name="runs")
+app.command("dagger")(dagger.dagger)
 app.add_typer(report.app, name="report")
+app.command("pipeline")(pipeline.pipeline)
+app.add_typer(runs.app, name="runs")
 app.command("ui")(runs.ui)
+app.add_typer(control.app, name="control")
+app.add_typer(tasks.app, name="tasks")
+app.add_typer(data.app, name="data")
 
 
 def main() -> None:

@@ -1,0 +1,63 @@
+"""``crdagger dagger``: rounds of delta-correction collection and residual training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from crdagger.cli.common import console, fail, print_json
+
+
+def dagger(
+    task: Annotated[str | None, typer.Option("--task", help="Task (default: the workspace's).")] = None,
+    rounds: Annotated[int, typer.Option(help="DAgger rounds (collect with the current policy, then retrain the residual).")] = 1,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Correction episodes per round.")] = 50,
+    warmup: Annotated[int | None, typer.Option(help="Episodes of the first round (default: batch size).")] = None,
+    whole_episode: Annotated[int, typer.Option("--whole-episode", help="Whole-episode corrections per round.")] = 0,
+    base: Annotated[Path | None, typer.Option(help="Base checkpoint (default: the latest base).")] = None,
+    method: Annotated[str, typer.Option(help="compliant-residual | residual.")] = "compliant-residual",
+    cumulative: Annotated[bool, typer.Option("--cumulative/--latest-only", help="Train each round on every round's data (default) or only the newest batch.")] = True,
+    sampler: Annotated[str, typer.Option(help="uniform | around-onset | post-onset.")] = "post-onset",
+    head: Annotated[str, typer.Option(help="mlp | gaussian | flow.")] = "mlp",
+    epochs: Annotated[int, typer.Option(help="Residual epochs per round.")] = 30,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log to MLflow.")] = False,
+    json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
+) -> None:
+    """Alternate on-policy delta corrections and residual training, keeping every round."""
+    from dataclasses import asdict
+
+    from crdagger import workspace
+    from crdagger.cli.train import residual_options
+    from crdagger.sim.tasks import get_task
+    from crdagger.studies.dagger import DaggerConfig, run_dagger
+    from crdagger.tracking import get_tracker
+    from crdagger.training.fit import FitConfig
+
+    task = task or workspace.default_task()
+    try:
+        get_task(task)
+        base = base or workspace.latest_model(task, "base")
+        cfg = DaggerConfig(task=task, rounds=rounds, batch_size=batch_size, warmup=warmup, whole_episode=whole_episode, method=method, cumulative=cumulative, options=residual_options(sampler, 4.0, 0.3, None, head, "auto"), fit=FitConfig(epochs=epochs, seed=seed), seed=seed)
+    except KeyError as e:
+        fail(str(e.args[0]))
+    except (ValueError, workspace.MissingStepError) as e:
+        fail(str(e))
+    tracker = get_tracker(no_track=no_track)
+    with tracker.parent(f"dagger-{task}", task, params={**asdict(cfg), "base": str(base)}, tags={"crdagger.step": "dagger", "crdagger.task": task}) as parent:
+
+        def run_step(name, params, fn):
+            if not json:
+                console.print(f"[bold]{name}[/] …")
+            with tracker.run(name, task, params=params, tags={"crdagger.step": name, "crdagger.task": task}, parent=parent) as run:
+                return fn(run)
+
+        results = run_dagger(cfg, Path(base), run_step=run_step)
+    rows = [{"round": r.round, "store": str(r.store), "model": str(r.model), "collect_success": r.collect_success, "corrections": r.corrections} for r in results]
+    if json:
+        print_json({"task": task, "base": str(base), "rounds": rows})
+        return
+    for r in rows:
+        console.print(f"round {r['round']}: collection success {r['collect_success']:.0%}, {r['corrections']} corrections → {r['model']}")

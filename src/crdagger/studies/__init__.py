@@ -1,0 +1,1 @@
+"""Studies: DAgger rounds, the one-command pipeline and ablation sweeps (variants x seeds)."""

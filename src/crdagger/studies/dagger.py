@@ -1,0 +1,103 @@
+"""DAgger rounds (paper §3, §5.5 "Training frequency and batch size").
+
+Round r collects ``batch`` on-policy delta-correction episodes with the *current* policy (the
+base, plus the residual of round r-1 from the second round on) and trains a new residual. By
+default each round's residual is trained from scratch on every round's corrections so far
+(stable; the paper warns that finetuning on the newest batch only forgets), and every round's
+store and model are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from crdagger import workspace
+from crdagger.training.fit import FitConfig
+
+
+@dataclass
+class DaggerConfig:
+    task: str
+    rounds: int = 1
+    batch_size: int = 50
+    """Correction episodes per round."""
+    warmup: int | None = None
+    """Episodes of the first round (default: batch_size). The paper's small-batch arm: 20 then
+    10 per update."""
+    whole_episode: int = 0
+    """Whole-episode corrections per round (the paper: 15 of 50)."""
+    method: str = "compliant-residual"
+    cumulative: bool = True
+    options: dict = field(default_factory=dict)
+    """Residual options (sampler, head, strategy, lookahead_ms)."""
+    fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30))
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.rounds < 1 or self.batch_size < 1 or (self.warmup is not None and self.warmup < 1):
+            raise ValueError("rounds, batch_size and warmup must be >= 1")
+        if self.method not in ("compliant-residual", "residual"):
+            raise ValueError(f"DAgger trains a residual method, got {self.method!r}")
+
+    def round_size(self, r: int) -> int:
+        return self.warmup if (r == 0 and self.warmup is not None) else self.batch_size
+
+
+@dataclass
+class RoundResult:
+    round: int
+    store: Path
+    model: Path
+    collect_success: float
+    corrections: int
+
+
+def run_dagger(
+    cfg: DaggerConfig,
+    base: Path,
+    run_step: Callable | None = None,
+    on_episode: Callable | None = None,
+) -> list[RoundResult]:
+    """Run the rounds. ``run_step(name, params, fn)`` wraps each step (the CLI and studies pass
+    one that opens an MLflow child run); ``fn(run)`` receives that run (or None)."""
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.sim.tasks import get_task
+    from crdagger.training.methods import TrainRequest, train
+
+    task = get_task(cfg.task)
+    run_step = run_step or (lambda name, params, fn: fn(None))
+    results: list[RoundResult] = []
+    residual: Path | None = None
+    stores: list[Path] = []
+    for r in range(cfg.rounds):
+        n = cfg.round_size(r)
+        store = workspace.new_store_path(task.name, "corrections")
+        ccfg = CollectConfig(mode="delta", policy=str(base), residual=None if residual is None else str(residual), episodes=n, whole_episode=min(cfg.whole_episode, n), seed=cfg.seed + 1000 * r)
+
+        def collect(run, ccfg=ccfg, store=store, n=n):
+            summary, _ = collect_to_store(task, ccfg, store, on_episode=on_episode)
+            if run is not None:
+                run.log_metrics({"success": summary.rates()[task.stages[-1]][0] / n, "corrections": float(sum(summary.corrections))})
+                run.log_output("dataset", str(store))
+            return summary
+
+        summary = run_step(f"dagger-round{r}-collect", {"round": r, "episodes": n, "residual": str(residual)}, collect)
+        stores.append(store)
+        data = tuple(stores) if cfg.cumulative else (store,)
+        out = workspace.new_model_dir(task.name, cfg.method)
+        req = TrainRequest(method=cfg.method, task=task.name, data=data, out_dir=out, base=base, fit=cfg.fit, options=dict(cfg.options))
+
+        def fit(run, req=req):
+            res = train(req)
+            if run is not None:
+                run.log_metrics({"best_val_loss": res.fit.best_val_loss or float("nan")})
+                run.log_output("model", str(res.out_dir))
+            return res
+
+        run_step(f"dagger-round{r}-train", {"round": r, "data": [str(p) for p in data]}, fit)
+        residual = out
+        k = summary.rates()[task.stages[-1]][0]
+        results.append(RoundResult(r, store, out, k / n, sum(summary.corrections)))
+    return results

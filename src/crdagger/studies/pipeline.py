@@ -1,0 +1,214 @@
+"""``crdagger pipeline``: the paper's loop for one task, one command, resumable step by step.
+
+    demos -> base policy -> base evaluation -> delta corrections -> compliant residual
+          -> evaluation (residual + the matched base arm on the same cases) -> report
+
+Every step is an MLflow child run of one parent run, and its output (a store, a checkpoint,
+a report directory) is recorded in ``data/pipelines/<task>-<stamp>/state.json`` as soon as it
+exists, so an interrupted pipeline resumes at the first unfinished step and nothing finished is
+redone. ``quick`` sizes finish in a few minutes on 2 cores; the default sizes are the paper's
+(150 demos, 50 corrections of which 15 whole-episode where the task uses that strategy, 20 test
+rollouts per arm).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from crdagger import workspace
+
+STEPS = ("demos", "base", "eval-base", "corrections", "residual", "eval", "report")
+
+
+@dataclass
+class PipelineConfig:
+    task: str
+    demos: int = 150
+    base_epochs: int = 100
+    corrections: int = 50
+    whole_episode: int | None = None
+    """Whole-episode corrections among them (default: 15 for tasks that decompose with the
+    whole-episode strategy, 0 for zero-label tasks, as the paper's Appendix)."""
+    residual_epochs: int = 60
+    eval_episodes: int | None = None
+    """Rollouts per arm (default: the task's 20 test cases)."""
+    workers: int = 2
+    seed: int = 0
+
+    def __post_init__(self):
+        for k in ("demos", "base_epochs", "corrections", "residual_epochs", "workers"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.whole_episode is None:
+            from crdagger.training.residual import DEFAULT_STRATEGY
+
+            zero = DEFAULT_STRATEGY.get(self.task, "whole-episode") == "zero-label"
+            self.whole_episode = 0 if zero else round(0.3 * self.corrections)
+        if not 0 <= self.whole_episode <= self.corrections:
+            raise ValueError("whole_episode must be in [0, corrections]")
+
+    @classmethod
+    def quick(cls, task: str, **kw) -> PipelineConfig:
+        """Small sizes for a few minutes on 2 cores (the machinery end to end, not the result)."""
+        return cls(task=task, **{"demos": 40, "base_epochs": 40, "corrections": 12, "residual_epochs": 30, "eval_episodes": 10, **kw})
+
+
+@dataclass
+class PipelineState:
+    directory: Path
+    config: dict
+    outputs: dict = field(default_factory=dict)
+    """step -> {"path": ..., "run_id": ..., "summary": {...}}"""
+    parent_run_id: str | None = None
+
+    @property
+    def file(self) -> Path:
+        return self.directory / "state.json"
+
+    def save(self) -> None:
+        tmp = self.file.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"config": self.config, "outputs": self.outputs, "parent_run_id": self.parent_run_id}, indent=2, default=str))
+        tmp.replace(self.file)
+
+    @classmethod
+    def load(cls, directory: Path) -> PipelineState:
+        d = json.loads((directory / "state.json").read_text())
+        return cls(directory, d["config"], d.get("outputs", {}), d.get("parent_run_id"))
+
+    @property
+    def done(self) -> bool:
+        return all(s in self.outputs for s in STEPS)
+
+
+def latest_state(task: str) -> PipelineState | None:
+    d = workspace.data_dir() / "pipelines"
+    runs = sorted(p for p in d.glob(f"{task}-*") if (p / "state.json").is_file()) if d.is_dir() else []
+    return PipelineState.load(runs[-1]) if runs else None
+
+
+def new_state(cfg: PipelineConfig) -> PipelineState:
+    d = workspace.data_dir() / "pipelines" / f"{cfg.task}-{workspace.stamp()}"
+    d.mkdir(parents=True)
+    st = PipelineState(d, asdict(cfg))
+    st.save()
+    return st
+
+
+def run_pipeline(
+    cfg: PipelineConfig,
+    state: PipelineState,
+    tracker,
+    on_step: Callable[[str, str], None] | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> PipelineState:
+    """Run every unfinished step of ``state`` (see the module docstring).
+
+    ``on_step(step, message)`` reports step starts/ends; ``on_progress(step, done, total)``
+    counts episodes within the collection and evaluation steps."""
+    from crdagger.data.store import EpisodeStore
+    from crdagger.evaluation import EvalConfig, evaluate_arms
+    from crdagger.reports.stagewise import stagewise_success
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.runtime.policies import PolicySpec
+    from crdagger.sim.tasks import get_task
+    from crdagger.training.fit import FitConfig
+    from crdagger.training.methods import TrainRequest, train
+
+    task = get_task(cfg.task)
+    out = state.outputs
+    note = on_step or (lambda step, msg: None)
+    tick = on_progress or (lambda step, done, total: None)
+
+    def counter(name: str, total: int):
+        done = [0]
+
+        def on_episode(*_):
+            done[0] += 1
+            tick(name, done[0], total)
+
+        return on_episode
+
+    if state.parent_run_id is not None:
+        parent_ctx = tracker.resume(state.parent_run_id)  # a resumed pipeline keeps its parent run
+    else:
+        parent_ctx = tracker.parent(f"pipeline-{task.name}", task.name, params=asdict(cfg), tags={"crdagger.step": "pipeline", "crdagger.task": task.name})
+    with parent_ctx as parent:
+        state.parent_run_id = parent.run_id
+        state.save()
+
+        def step(name: str, fn):
+            if name in out:
+                note(name, f"done earlier → {out[name]['path']}")
+                return
+            note(name, "running")
+            with tracker.run(f"{name}-{task.name}", task.name, params={"step": name, **asdict(cfg)}, tags={"crdagger.step": name, "crdagger.task": task.name, "crdagger.parent_step": "pipeline"}, parent=parent) as run:
+                path, summary = fn(run)
+                out[name] = {"path": str(path), "run_id": run.run_id, "summary": summary}
+                state.save()
+            note(name, f"→ {path}")
+
+        def demos(run):
+            p = workspace.new_store_path(task.name, "demos")
+            s, _ = collect_to_store(task, CollectConfig(mode="expert", episodes=cfg.demos, seed=cfg.seed), p, on_episode=counter("demos", cfg.demos))
+            run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
+            return p, {"success": s.rates()[task.stages[-1]][0] / cfg.demos}
+
+        def base(run):
+            d = Path(out["demos"]["path"])
+            o = workspace.new_model_dir(task.name, "base")
+            run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
+            r = train(TrainRequest(method="base", task=task.name, data=(d,), out_dir=o, fit=FitConfig(epochs=cfg.base_epochs, seed=cfg.seed)))
+            run.log_output("model", str(o))
+            return o, {"best_val_loss": r.fit.best_val_loss, "wall_s": r.fit.wall_s}
+
+        def evaluate(run, specs, kind, labels):
+            p = workspace.new_store_path(task.name, "evaluations")
+            n = cfg.eval_episodes or len(task.test_cases())
+            results = evaluate_arms(task, specs, EvalConfig(episodes=n, seed=cfg.seed, workers=cfg.workers), p, on_episode=counter(kind, n * len(specs)))
+            summary = {}
+            for i, (label, r) in enumerate(zip(labels, results, strict=True)):
+                tab = r.table()
+                arm = "policy" if i == 0 else "base_arm"  # metric names: no checkpoint names
+                run.log_table(tab, f"stagewise-{arm}.csv")
+                summary[label] = {row["stage"]: row["rate"] for row in tab.to_dict("records")}
+                run.log_metrics({f"{kind}.{arm}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
+            run.log_output("dataset", str(p))
+            return p, summary
+
+        def corrections(run):
+            p = workspace.new_store_path(task.name, "corrections")
+            base_dir = out["base"]["path"]
+            run.use_model(base_dir)
+            s, _ = collect_to_store(task, CollectConfig(mode="delta", policy=base_dir, episodes=cfg.corrections, whole_episode=cfg.whole_episode, seed=cfg.seed + 1), p, on_episode=counter("corrections", cfg.corrections))
+            run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
+            return p, {"success": s.rates()[task.stages[-1]][0] / cfg.corrections, "corrections": sum(s.corrections)}
+
+        def residual(run):
+            d, b = Path(out["corrections"]["path"]), Path(out["base"]["path"])
+            o = workspace.new_model_dir(task.name, "compliant-residual")
+            run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
+            run.use_model(str(b))
+            r = train(TrainRequest(method="compliant-residual", task=task.name, data=(d,), out_dir=o, base=b, fit=FitConfig(epochs=cfg.residual_epochs, seed=cfg.seed)))
+            run.log_output("model", str(o))
+            return o, {"best_val_loss": r.fit.best_val_loss, "n_train_samples": r.n_train_samples}
+
+        def report(run):
+            rep = stagewise_success([Path(out["eval"]["path"])])
+            d = workspace.reports_dir() / "pipeline" / state.directory.name
+            files = rep.save(d)
+            for f in files.values():
+                run.log_artifact(f)
+            rep.close()
+            return d, rep.summary
+
+        step("demos", demos)
+        step("base", base)
+        step("eval-base", lambda run: evaluate(run, [PolicySpec(out["base"]["path"])], "eval-base", ["base"]))
+        step("corrections", corrections)
+        step("residual", residual)
+        step("eval", lambda run: evaluate(run, [PolicySpec(out["base"]["path"], out["residual"]["path"]), PolicySpec(out["base"]["path"])], "eval", ["base + compliant residual", "base"]))
+        step("report", report)
+    return state

@@ -1,0 +1,44 @@
+"""`crdagger pipeline` end to end in a tiny configuration (real code, tiny sizes), resumable,
+with every step a child run of one MLflow parent run."""
+
+import json
+
+from typer.testing import CliRunner
+
+from crdagger.cli.main import app
+from crdagger.studies.pipeline import STEPS, PipelineConfig, PipelineState, new_state, run_pipeline
+from crdagger.tracking import get_tracker
+
+
+def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    cfg = PipelineConfig(task="gear-insert", demos=3, base_epochs=1, corrections=2, residual_epochs=1, eval_episodes=2, workers=1)
+    state = new_state(cfg)
+    tracker = get_tracker()
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_corrections(step, msg):
+        if step == "residual" and msg == "running":
+            raise Stop
+
+    try:
+        run_pipeline(cfg, state, tracker, on_step=stop_after_corrections)
+    except Stop:
+        pass
+    saved = PipelineState.load(state.directory)
+    assert list(saved.outputs) == ["demos", "base", "eval-base", "corrections"]
+    first = dict(saved.outputs)
+    # Resume through the CLI: finished steps are not redone, the rest completes.
+    r = CliRunner().invoke(app, ["pipeline", "--task", "gear-insert", "--resume", str(state.directory), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert set(d["outputs"]) == set(STEPS)
+    for k in first:
+        assert d["outputs"][k]["path"] == first[k]["path"]
+    final = d["outputs"]["eval"]["summary"]
+    assert set(final) == {"base + compliant residual", "base"}
+    children = get_tracker().children(d["parent_run_id"])
+    assert {f"{s}-gear-insert" for s in STEPS} <= set(children)
