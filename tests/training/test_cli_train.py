@@ -116,7 +116,11 @@ def test_progress_bar_and_summary_without_json(home, make_store):
         (["--method", "base", "--task", "synthetic", "--data", "nowhere.zarr"], "does not exist"),
         (
             ["--method", "compliant-residual", "--task", "synthetic"],
-            "not implemented yet (issue 7)",
+            "crdagger train --method base --task synthetic",
+        ),
+        (
+            ["--method", "compliant-residual", "--task", "synthetic", "--sampler", "dense"],
+            "unknown sampler 'dense'",
         ),
         (["--method", "dance", "--task", "synthetic"], "unknown method 'dance'"),
         (["--resume", "nowhere"], "not a training run directory"),
@@ -142,3 +146,38 @@ def test_wrong_task_or_no_demos_is_a_clear_error(home, make_store):
         app, ["train", "--method", "base", "--task", "synthetic", "--data", str(corr)]
     )
     assert r.exit_code == 2 and "no training episodes for --method base" in _flat(r.output)
+
+
+def test_base_on_a_store_with_a_tool_pose_trains_the_relative_representation(home):
+    """A store whose episodes record ``tool_pose9`` (every real task) gets tool-relative actions
+    and observations; ``act`` still returns absolute poses, which move with the scene."""
+    import dataclasses
+
+    from crdagger.data.store import EpisodeStore
+    from crdagger.data.synthetic import synthetic_episode
+
+    fields = [["tool_pose9", 9], ["axis_pos", 3]]
+    p = home / "data" / "stores" / "synthetic" / "demos-20250101T000000000000Z.zarr"
+    store = EpisodeStore.create(p, task="synthetic")
+    with store.writer() as w:
+        for k in range(4):
+            ep = synthetic_episode(
+                seed=k, task="synthetic", correction_mode="expert", obs_width=12, correction_s=None
+            )
+            meta = dataclasses.replace(ep.meta, extra={**ep.meta.extra, "obs_fields": fields})
+            w.append(dataclasses.replace(ep, meta=meta))
+    out = _train("--method", "base", "--task", "synthetic")
+    cfg = read_checkpoint(out["checkpoint"]).model_config
+    assert cfg["action_frame"] == "tcp" and cfg["obs_frame"] == "tool"
+    assert cfg["rel_positions"] == [[0, -1], [9, -1]]
+    hist = np.zeros((2, 12), dtype=np.float32)
+    hist[:, 3], hist[:, 7] = 1.0, 1.0  # identity tool rotation
+    hist[:, :3] = [0.5, -0.2, 0.3]
+    policy = BasePolicy.load(out["checkpoint"], expect_task="synthetic")
+    z = np.random.default_rng(0).normal(size=(32, 9))
+    plan = policy.act(hist, z)
+    assert plan.shape == (32, 4, 4) and np.isfinite(plan).all()
+    moved = hist.copy()
+    moved[:, 0:3] += 0.1
+    moved[:, 9:12] += 0.1  # the whole scene 10 cm away: the same plan, 10 cm away
+    np.testing.assert_allclose(policy.act(moved, z)[:, :3, 3], plan[:, :3, 3] + 0.1, atol=1e-4)
