@@ -8,6 +8,7 @@ from __future__ import annotations
 import typer
 
 from crdagger.cli import (
+    ablate,
     collect,
     control,
     dagger,
@@ -35,6 +36,7 @@ app.command("decompose")(decompose.decompose)
 app.command("train")(train.train)
 app.command("eval")(evaluate.eval_command)
 app.command("dagger")(dagger.dagger)
+app.command("ablate")(ablate.ablate)
 app.add_typer(report.app, name="report")
 app.command("pipeline")(pipeline.pipeline)
 app.add_typer(runs.app, name="runs")

@@ -74,20 +74,44 @@ def run_dagger(
     for r in range(cfg.rounds):
         n = cfg.round_size(r)
         store = workspace.new_store_path(task.name, "corrections")
-        ccfg = CollectConfig(mode="delta", policy=str(base), residual=None if residual is None else str(residual), episodes=n, whole_episode=min(cfg.whole_episode, n), seed=cfg.seed + 1000 * r)
+        ccfg = CollectConfig(
+            mode="delta",
+            policy=str(base),
+            residual=None if residual is None else str(residual),
+            episodes=n,
+            whole_episode=min(cfg.whole_episode, n),
+            seed=cfg.seed + 1000 * r,
+        )
 
         def collect(run, ccfg=ccfg, store=store, n=n):
             summary, _ = collect_to_store(task, ccfg, store, on_episode=on_episode)
             if run is not None:
-                run.log_metrics({"success": summary.rates()[task.stages[-1]][0] / n, "corrections": float(sum(summary.corrections))})
+                run.log_metrics(
+                    {
+                        "success": summary.rates()[task.stages[-1]][0] / n,
+                        "corrections": float(sum(summary.corrections)),
+                    }
+                )
                 run.log_output("dataset", str(store))
             return summary
 
-        summary = run_step(f"dagger-round{r}-collect", {"round": r, "episodes": n, "residual": str(residual)}, collect)
+        summary = run_step(
+            f"dagger-round{r}-collect",
+            {"round": r, "episodes": n, "residual": str(residual)},
+            collect,
+        )
         stores.append(store)
         data = tuple(stores) if cfg.cumulative else (store,)
         out = workspace.new_model_dir(task.name, cfg.method)
-        req = TrainRequest(method=cfg.method, task=task.name, data=data, out_dir=out, base=base, fit=cfg.fit, options=dict(cfg.options))
+        req = TrainRequest(
+            method=cfg.method,
+            task=task.name,
+            data=data,
+            out_dir=out,
+            base=base,
+            fit=cfg.fit,
+            options=dict(cfg.options),
+        )
 
         def fit(run, req=req):
             res = train(req)

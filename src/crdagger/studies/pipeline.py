@@ -53,7 +53,17 @@ class PipelineConfig:
     @classmethod
     def quick(cls, task: str, **kw) -> PipelineConfig:
         """Small sizes for a few minutes on 2 cores (the machinery end to end, not the result)."""
-        return cls(task=task, **{"demos": 40, "base_epochs": 40, "corrections": 12, "residual_epochs": 30, "eval_episodes": 10, **kw})
+        return cls(
+            task=task,
+            **{
+                "demos": 40,
+                "base_epochs": 40,
+                "corrections": 12,
+                "residual_epochs": 30,
+                "eval_episodes": 10,
+                **kw,
+            },
+        )
 
 
 @dataclass
@@ -70,7 +80,17 @@ class PipelineState:
 
     def save(self) -> None:
         tmp = self.file.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"config": self.config, "outputs": self.outputs, "parent_run_id": self.parent_run_id}, indent=2, default=str))
+        tmp.write_text(
+            json.dumps(
+                {
+                    "config": self.config,
+                    "outputs": self.outputs,
+                    "parent_run_id": self.parent_run_id,
+                },
+                indent=2,
+                default=str,
+            )
+        )
         tmp.replace(self.file)
 
     @classmethod
@@ -85,7 +105,9 @@ class PipelineState:
 
 def latest_state(task: str) -> PipelineState | None:
     d = workspace.data_dir() / "pipelines"
-    runs = sorted(p for p in d.glob(f"{task}-*") if (p / "state.json").is_file()) if d.is_dir() else []
+    runs = (
+        sorted(p for p in d.glob(f"{task}-*") if (p / "state.json").is_file()) if d.is_dir() else []
+    )
     return PipelineState.load(runs[-1]) if runs else None
 
 
@@ -134,7 +156,12 @@ def run_pipeline(
     if state.parent_run_id is not None:
         parent_ctx = tracker.resume(state.parent_run_id)  # a resumed pipeline keeps its parent run
     else:
-        parent_ctx = tracker.parent(f"pipeline-{task.name}", task.name, params=asdict(cfg), tags={"crdagger.step": "pipeline", "crdagger.task": task.name})
+        parent_ctx = tracker.parent(
+            f"pipeline-{task.name}",
+            task.name,
+            params=asdict(cfg),
+            tags={"crdagger.step": "pipeline", "crdagger.task": task.name},
+        )
     with parent_ctx as parent:
         state.parent_run_id = parent.run_id
         state.save()
@@ -144,7 +171,17 @@ def run_pipeline(
                 note(name, f"done earlier → {out[name]['path']}")
                 return
             note(name, "running")
-            with tracker.run(f"{name}-{task.name}", task.name, params={"step": name, **asdict(cfg)}, tags={"crdagger.step": name, "crdagger.task": task.name, "crdagger.parent_step": "pipeline"}, parent=parent) as run:
+            with tracker.run(
+                f"{name}-{task.name}",
+                task.name,
+                params={"step": name, **asdict(cfg)},
+                tags={
+                    "crdagger.step": name,
+                    "crdagger.task": task.name,
+                    "crdagger.parent_step": "pipeline",
+                },
+                parent=parent,
+            ) as run:
                 path, summary = fn(run)
                 out[name] = {"path": str(path), "run_id": run.run_id, "summary": summary}
                 state.save()
@@ -152,7 +189,12 @@ def run_pipeline(
 
         def demos(run):
             p = workspace.new_store_path(task.name, "demos")
-            s, _ = collect_to_store(task, CollectConfig(mode="expert", episodes=cfg.demos, seed=cfg.seed), p, on_episode=counter("demos", cfg.demos))
+            s, _ = collect_to_store(
+                task,
+                CollectConfig(mode="expert", episodes=cfg.demos, seed=cfg.seed),
+                p,
+                on_episode=counter("demos", cfg.demos),
+            )
             run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
             return p, {"success": s.rates()[task.stages[-1]][0] / cfg.demos}
 
@@ -160,21 +202,37 @@ def run_pipeline(
             d = Path(out["demos"]["path"])
             o = workspace.new_model_dir(task.name, "base")
             run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
-            r = train(TrainRequest(method="base", task=task.name, data=(d,), out_dir=o, fit=FitConfig(epochs=cfg.base_epochs, seed=cfg.seed)))
+            r = train(
+                TrainRequest(
+                    method="base",
+                    task=task.name,
+                    data=(d,),
+                    out_dir=o,
+                    fit=FitConfig(epochs=cfg.base_epochs, seed=cfg.seed),
+                )
+            )
             run.log_output("model", str(o))
             return o, {"best_val_loss": r.fit.best_val_loss, "wall_s": r.fit.wall_s}
 
         def evaluate(run, specs, kind, labels):
             p = workspace.new_store_path(task.name, "evaluations")
             n = cfg.eval_episodes or len(task.test_cases())
-            results = evaluate_arms(task, specs, EvalConfig(episodes=n, seed=cfg.seed, workers=cfg.workers), p, on_episode=counter(kind, n * len(specs)))
+            results = evaluate_arms(
+                task,
+                specs,
+                EvalConfig(episodes=n, seed=cfg.seed, workers=cfg.workers),
+                p,
+                on_episode=counter(kind, n * len(specs)),
+            )
             summary = {}
             for i, (label, r) in enumerate(zip(labels, results, strict=True)):
                 tab = r.table()
                 arm = "policy" if i == 0 else "base_arm"  # metric names: no checkpoint names
                 run.log_table(tab, f"stagewise-{arm}.csv")
                 summary[label] = {row["stage"]: row["rate"] for row in tab.to_dict("records")}
-                run.log_metrics({f"{kind}.{arm}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
+                run.log_metrics(
+                    {f"{kind}.{arm}.{row['stage']}": row["rate"] for row in tab.to_dict("records")}
+                )
             run.log_output("dataset", str(p))
             return p, summary
 
@@ -182,16 +240,39 @@ def run_pipeline(
             p = workspace.new_store_path(task.name, "corrections")
             base_dir = out["base"]["path"]
             run.use_model(base_dir)
-            s, _ = collect_to_store(task, CollectConfig(mode="delta", policy=base_dir, episodes=cfg.corrections, whole_episode=cfg.whole_episode, seed=cfg.seed + 1), p, on_episode=counter("corrections", cfg.corrections))
+            s, _ = collect_to_store(
+                task,
+                CollectConfig(
+                    mode="delta",
+                    policy=base_dir,
+                    episodes=cfg.corrections,
+                    whole_episode=cfg.whole_episode,
+                    seed=cfg.seed + 1,
+                ),
+                p,
+                on_episode=counter("corrections", cfg.corrections),
+            )
             run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
-            return p, {"success": s.rates()[task.stages[-1]][0] / cfg.corrections, "corrections": sum(s.corrections)}
+            return p, {
+                "success": s.rates()[task.stages[-1]][0] / cfg.corrections,
+                "corrections": sum(s.corrections),
+            }
 
         def residual(run):
             d, b = Path(out["corrections"]["path"]), Path(out["base"]["path"])
             o = workspace.new_model_dir(task.name, "compliant-residual")
             run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
             run.use_model(str(b))
-            r = train(TrainRequest(method="compliant-residual", task=task.name, data=(d,), out_dir=o, base=b, fit=FitConfig(epochs=cfg.residual_epochs, seed=cfg.seed)))
+            r = train(
+                TrainRequest(
+                    method="compliant-residual",
+                    task=task.name,
+                    data=(d,),
+                    out_dir=o,
+                    base=b,
+                    fit=FitConfig(epochs=cfg.residual_epochs, seed=cfg.seed),
+                )
+            )
             run.log_output("model", str(o))
             return o, {"best_val_loss": r.fit.best_val_loss, "n_train_samples": r.n_train_samples}
 
@@ -206,9 +287,23 @@ def run_pipeline(
 
         step("demos", demos)
         step("base", base)
-        step("eval-base", lambda run: evaluate(run, [PolicySpec(out["base"]["path"])], "eval-base", ["base"]))
+        step(
+            "eval-base",
+            lambda run: evaluate(run, [PolicySpec(out["base"]["path"])], "eval-base", ["base"]),
+        )
         step("corrections", corrections)
         step("residual", residual)
-        step("eval", lambda run: evaluate(run, [PolicySpec(out["base"]["path"], out["residual"]["path"]), PolicySpec(out["base"]["path"])], "eval", ["base + compliant residual", "base"]))
+        step(
+            "eval",
+            lambda run: evaluate(
+                run,
+                [
+                    PolicySpec(out["base"]["path"], out["residual"]["path"]),
+                    PolicySpec(out["base"]["path"]),
+                ],
+                "eval",
+                ["base + compliant residual", "base"],
+            ),
+        )
         step("report", report)
     return state

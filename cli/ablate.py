@@ -1,0 +1,145 @@
+"""``crdagger ablate NAME``: one of the paper's ablations, variants × seeds as MLflow child runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from crdagger.cli.common import console, fail, print_json
+
+
+def ablate(
+    name: Annotated[
+        str | None,
+        typer.Argument(
+            help="sampling | decomposition | update-method | policy-head | correction-method | batch-size | multi-batch | tracking | main-comparison (optional with --spec)."
+        ),
+    ] = None,
+    task: Annotated[
+        str | None, typer.Option("--task", help="Task (default: the spec's, else the workspace's).")
+    ] = None,
+    seeds: Annotated[
+        int | None,
+        typer.Option(
+            help="Repeats: training, collection and evaluation seeds seed..seed+N-1 [default: 1]."
+        ),
+    ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            help="Correction batch size (per round for batch-size/multi-batch) [default: 50]; for the shared-store studies it collects a fresh batch instead of using the latest store."
+        ),
+    ] = None,
+    eval_episodes: Annotated[
+        int | None,
+        typer.Option("--eval-episodes", help="Rollouts per arm [default: one per test case]."),
+    ] = None,
+    executor: Annotated[
+        str | None,
+        typer.Option(help="local (process pool, inline with one worker) | ray [default: local]."),
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="Concurrent child runs [default: 1].")] = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue the latest run of this ablation: finished children are not rerun.",
+        ),
+    ] = False,
+    spec: Annotated[
+        Path | None,
+        typer.Option(
+            "--spec", help="A TOML spec (experiments/*.toml); options given here override it."
+        ),
+    ] = None,
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log to MLflow.")] = False,
+    json: Annotated[
+        bool, typer.Option("--json", help="Print machine-readable output only.")
+    ] = False,
+) -> None:
+    """Run an ablation: a parent run, one child per variant × seed, a matched base arm, a summary."""
+    from crdagger import workspace
+    from crdagger.studies.ablate import run_ablation
+    from crdagger.studies.executors import ExecutorUnavailableError
+    from crdagger.studies.specs import AblationConfig, SpecError, load_spec
+    from crdagger.tracking import TrackingError, get_tracker
+
+    over = {
+        "task": task,
+        "seeds": seeds,
+        "episodes": episodes,
+        "eval_episodes": eval_episodes,
+        "executor": executor,
+        "workers": workers,
+    }
+    try:
+        if spec is not None:
+            cfg = load_spec(spec, **over)
+            if name is not None and name != cfg.study:
+                fail(
+                    f"{spec} is a {cfg.study!r} spec, not {name!r}: drop NAME or pick the matching spec"
+                )
+        elif name is None:
+            fail("give an ablation NAME or --spec experiments/<study>.toml")
+        else:
+            cfg = AblationConfig(study=name, **{k: v for k, v in over.items() if v is not None})
+    except SpecError as e:
+        fail(str(e))
+
+    def note(what, job, msg):
+        if not json:
+            style = {"failed": "red", "skipped": "yellow", "done": "green"}.get(what, "dim")
+            console.print(f"[{style}]{what:8s}[/] {job:28s} {msg}")
+
+    try:
+        res = run_ablation(cfg, get_tracker(no_track=no_track), resume=resume, on_event=note)
+    except (SpecError, ExecutorUnavailableError, workspace.MissingStepError, TrackingError) as e:
+        fail(str(e))
+    if json:
+        print_json(
+            {
+                "study": res.study,
+                "task": res.task,
+                "directory": str(res.directory),
+                "parent_run_id": res.parent_run_id,
+                "report": str(res.report_dir) if res.report_dir else None,
+                "summary": res.summary.to_dict("records"),
+                "ran": res.ran,
+                "reused": res.reused,
+                "failed": res.failed,
+                "wall_s": res.wall_s,
+            }
+        )
+    else:
+        _print_summary(res)
+    if res.failed:
+        fail(
+            f"{len(res.failed)} child run(s) failed or were skipped ({', '.join(res.failed)}); rerun with --resume to retry them",
+            code=1,
+        )
+
+
+def _print_summary(res) -> None:
+    from rich.table import Table
+
+    if res.summary.empty:
+        console.print("no arm finished: nothing to summarise")
+        return
+    tab = Table(title=f"ablation {res.study} on {res.task}: final-stage success (Wilson 95% CI)")
+    for c in ("arm", "seeds", "success", "95% CI", "vs matched base"):
+        tab.add_column(c, justify="left" if c == "arm" else "right")
+    for r in res.summary.to_dict("records"):
+        vs = "" if r["base_rate"] is None or r["arm"].startswith("base") else f"{r['vs_base']:+.0%}"
+        tab.add_row(
+            r["arm"],
+            str(r["seeds"]),
+            f"{r['successes']}/{r['n']} = {r['rate']:.0%}",
+            f"[{r['ci_low']:.0%}, {r['ci_high']:.0%}]",
+            vs,
+        )
+    console.print(tab)
+    console.print(
+        f"report: {res.report_dir}   MLflow parent run: {res.parent_run_id}   ({res.wall_s:.0f} s; {len(res.ran)} ran, {len(res.reused)} reused)"
+    )

@@ -1,0 +1,264 @@
+"""Ablation configurations and the TOML specs under ``experiments/`` that describe them.
+
+One :class:`AblationConfig` says everything ``crdagger ablate`` runs: which study, on which task,
+how many seeds, the sizes (correction batch, evaluation rollouts, epochs) and the inputs (base
+checkpoint, demos, corrections; default: the workspace's latest). A spec file is the same thing in
+TOML (``tomllib``), with the fields grouped into sections::
+
+    study = "sampling"              # required: one of STUDIES
+    description = "free text"       # ignored by the runner
+    task = "book-flip"              # default: the workspace's task
+    seeds = 3                       # training/evaluation seeds seed, seed+1, ...
+    seed = 0
+    workers = 1
+    executor = "local"              # local | ray
+    variants = ["uniform", "post-onset"]   # a subset of the study's variants (default: all)
+    cumulative = true               # batch-size / multi-batch: train each round on all rounds
+
+    [inputs]                        # default: the workspace's latest of each
+    base = "data/models/book-flip/base-..."
+    demos = "data/stores/book-flip/demos-....zarr"
+    corrections = "collect"         # a store path, or "collect" a fresh shared batch
+
+    [sizes]
+    episodes = 50                   # correction batch (per round for the DAgger studies)
+    whole_episode = 15              # whole-episode corrections in a collected delta batch
+    eval_episodes = 20              # rollouts per arm (default: the task's test cases)
+    episode_s = 12.0                # cap on every episode's duration (smoke runs only)
+    rounds = 3                      # multi-batch: batches; batch-size: updates after warm-up
+
+    [train]
+    residual_epochs = 60
+    retrain_epochs = 100
+    finetune_epochs = 30
+    batch_size = 128
+    max_steps = 2000
+    kl_weight = 1.0
+    strategy = "zero-label"        # default: the task's (zero-label for book-flip)
+
+Unknown keys, sections and wrongly typed values are refused with the key's name and the valid
+ones, before anything runs.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+STUDIES: tuple[str, ...] = (
+    "sampling",
+    "decomposition",
+    "update-method",
+    "policy-head",
+    "correction-method",
+    "batch-size",
+    "multi-batch",
+    "tracking",
+    "main-comparison",
+)
+EXECUTORS = ("local", "ray")
+
+
+class SpecError(ValueError):
+    """A spec file or an ablation option is invalid; the message names the key and the fix."""
+
+
+@dataclass
+class AblationConfig:
+    """Attributes:
+    study: which ablation (:data:`STUDIES`).
+    task: the task (None: the workspace's default task).
+    seeds: repeats; seed ``seed + k`` seeds the k-th repeat's training, collection and the
+        evaluation of *every* arm of that repeat (so all arms of a repeat meet the same cases,
+        noise and perception biases).
+    seed: the first seed.
+    variants: a subset of the study's variants (None: all).
+    workers: concurrent child runs.
+    executor: ``local`` (a process pool; inline when ``workers == 1``) or ``ray``.
+    cumulative: DAgger studies: train each round's residual on every round's corrections (True)
+        or on the newest batch only (False).
+    base, demos, corrections: inputs (None: the workspace's latest; ``corrections =
+        "collect"``: collect a fresh shared batch from the base).
+    episodes: correction episodes (a shared batch, a per-method batch, or per DAgger round;
+        None: the paper's 50). For the studies that share one corrections store, setting it
+        collects a fresh batch of that size instead of using the latest store.
+    whole_episode: whole-episode corrections in a collected delta batch (None: the paper's
+        rule: 30% for tasks decomposed with the whole-episode strategy, else 0).
+    eval_episodes: rollouts per arm (None: one per test case of the task).
+    episode_s: cap on each episode's duration [s] (None: the task's); for smoke runs only — a
+        capped episode usually cannot finish the task.
+    rounds: multi-batch: number of batches; batch-size: updates after the warm-up batch.
+    residual_epochs, retrain_epochs, finetune_epochs: epochs per update method family.
+    batch_size, max_steps: fit overrides (None: :class:`~crdagger.training.fit.FitConfig`'s).
+    kl_weight: finetune-kl's regulariser weight.
+    strategy: decomposition strategy of the studies that do not vary it (None: the task's, as
+        the paper's Appendix: zero-label for book-flip, whole-episode elsewhere).
+    description: free text (from the spec file).
+    """
+
+    study: str
+    task: str | None = None
+    seeds: int = 1
+    seed: int = 0
+    variants: list[str] | None = None
+    workers: int = 1
+    executor: str = "local"
+    cumulative: bool = True
+    base: str | None = None
+    demos: str | None = None
+    corrections: str | None = None
+    episodes: int | None = None
+    whole_episode: int | None = None
+    eval_episodes: int | None = None
+    episode_s: float | None = None
+    rounds: int = 3
+    residual_epochs: int = 60
+    retrain_epochs: int = 100
+    finetune_epochs: int = 30
+    batch_size: int | None = None
+    max_steps: int | None = None
+    kl_weight: float = 1.0
+    strategy: str | None = None
+    description: str = ""
+    spec_file: str | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.study not in STUDIES:
+            raise SpecError(f"unknown ablation {self.study!r}; valid: {', '.join(STUDIES)}")
+        if self.executor not in EXECUTORS:
+            raise SpecError(
+                f"executor must be one of {', '.join(EXECUTORS)}, got {self.executor!r}"
+            )
+        for k in (
+            "seeds",
+            "workers",
+            "rounds",
+            "residual_epochs",
+            "retrain_epochs",
+            "finetune_epochs",
+        ):
+            if getattr(self, k) < 1:
+                raise SpecError(f"{k} must be >= 1, got {getattr(self, k)}")
+        for k in ("episodes", "eval_episodes", "batch_size", "max_steps"):
+            v = getattr(self, k)
+            if v is not None and v < 1:
+                raise SpecError(f"{k} must be >= 1, got {v}")
+        if self.whole_episode is not None and self.whole_episode < 0:
+            raise SpecError(f"whole_episode must be >= 0, got {self.whole_episode}")
+        if self.episode_s is not None and not (
+            math.isfinite(self.episode_s) and self.episode_s > 0
+        ):
+            raise SpecError(f"episode_s must be > 0, got {self.episode_s}")
+        if self.strategy not in (None, "zero-label", "whole-episode"):
+            raise SpecError(f"strategy must be zero-label or whole-episode, got {self.strategy!r}")
+        if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
+            raise SpecError(f"kl_weight must be >= 0, got {self.kl_weight}")
+        if self.variants is not None:
+            from crdagger.studies.ablate import study_variants
+
+            valid = study_variants(self.study)
+            bad = [v for v in self.variants if v not in valid]
+            if bad or not self.variants:
+                raise SpecError(
+                    f"unknown variant(s) {', '.join(map(repr, bad)) or '(none given)'} for the "
+                    f"{self.study} ablation; valid: {', '.join(valid)}"
+                )
+
+    def identity(self) -> dict[str, Any]:
+        """What must match for ``--resume`` to continue a study (not how it is executed)."""
+        d = asdict(self)
+        for k in ("workers", "executor", "description", "spec_file"):
+            d.pop(k)
+        return d
+
+
+# section -> key -> (accepted python types, description for errors)
+_TOP = {
+    "study": (str,),
+    "description": (str,),
+    "task": (str,),
+    "seeds": (int,),
+    "seed": (int,),
+    "workers": (int,),
+    "executor": (str,),
+    "variants": (list,),
+    "cumulative": (bool,),
+}
+SECTIONS: dict[str, dict[str, tuple[type, ...]]] = {
+    "inputs": {"base": (str,), "demos": (str,), "corrections": (str,)},
+    "sizes": {
+        "episodes": (int,),
+        "whole_episode": (int,),
+        "eval_episodes": (int,),
+        "episode_s": (int, float),
+        "rounds": (int,),
+    },
+    "train": {
+        "residual_epochs": (int,),
+        "retrain_epochs": (int,),
+        "finetune_epochs": (int,),
+        "batch_size": (int,),
+        "max_steps": (int,),
+        "kl_weight": (int, float),
+        "strategy": (str,),
+    },
+}
+
+
+def _check_type(where: str, value: Any, types: tuple[type, ...]) -> Any:
+    # bool is an int in Python: refuse it where a number is meant, and the reverse.
+    ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+    if not ok:
+        names = " or ".join(t.__name__ for t in types)
+        raise SpecError(f"{where} must be a {names}, got {value!r} ({type(value).__name__})")
+    if isinstance(value, list) and not all(isinstance(v, str) for v in value):
+        raise SpecError(f"{where} must be a list of strings, got {value!r}")
+    return float(value) if float in types and not isinstance(value, bool) else value
+
+
+def parse_spec(doc: dict[str, Any], source: str = "<spec>") -> dict[str, Any]:
+    """A parsed TOML document -> :class:`AblationConfig` keyword arguments (validated keys)."""
+    valid_top = [*_TOP, *(f"[{s}]" for s in SECTIONS)]
+    out: dict[str, Any] = {}
+    for key, value in doc.items():
+        if key in SECTIONS:
+            if not isinstance(value, dict):
+                raise SpecError(f"{source}: [{key}] must be a table (a [{key}] section)")
+            valid = SECTIONS[key]
+            for k, v in value.items():
+                if k not in valid:
+                    raise SpecError(
+                        f"{source}: unknown key {key}.{k!s}; valid keys in [{key}]: {', '.join(valid)}"
+                    )
+                out[k] = _check_type(f"{source}: {key}.{k}", v, valid[k])
+        elif key in _TOP:
+            out[key] = _check_type(f"{source}: {key}", value, _TOP[key])
+        else:
+            where = next((s for s, keys in SECTIONS.items() if key in keys), None)
+            hint = f" (it belongs in the [{where}] section)" if where else ""
+            raise SpecError(f"{source}: unknown key {key!r}{hint}; valid: {', '.join(valid_top)}")
+    if "study" not in out:
+        raise SpecError(f"{source}: missing key 'study' (one of {', '.join(STUDIES)})")
+    return out
+
+
+def load_spec(path: str | Path, **overrides: Any) -> AblationConfig:
+    """Read and validate a spec file; ``overrides`` (the command line's explicit options, None
+    values ignored) replace its values."""
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"spec file {p} does not exist")
+    try:
+        doc = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{p}: not valid TOML: {e}") from None
+    kw = parse_spec(doc, str(p))
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    return AblationConfig(**kw, spec_file=str(p))
+
+
+def config_fields() -> list[str]:
+    return [f.name for f in fields(AblationConfig)]

@@ -1,0 +1,186 @@
+"""Spec parsing and variant planning of every ablation (nothing runs; fast)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from crdagger.studies.ablate import StudyContext, plan_jobs, study_variants
+from crdagger.studies.specs import STUDIES, AblationConfig, SpecError, load_spec
+
+EXPERIMENTS = Path(__file__).resolve().parents[2] / "experiments"
+
+
+def ctx(task="gear-insert", corrections="/s/corr.zarr", demos="/s/demos.zarr"):
+    return StudyContext(
+        task=task, directory="/tmp/x", base="/m/base", demos=demos, corrections=corrections
+    )
+
+
+def by_name(jobs):
+    return {j.name: j for j in jobs}
+
+
+def check_graph(jobs):
+    names = [j.name for j in jobs]
+    assert len(names) == len(set(names)), "child run names must be unique"
+    seen = set()
+    for j in jobs:  # plans are topologically ordered and every dependency exists
+        assert set(j.deps) <= seen, (j.name, j.deps)
+        seen.add(j.name)
+
+
+def test_every_study_has_a_spec_and_a_quick_spec_that_parse():
+    for study in STUDIES:
+        for p in (EXPERIMENTS / f"{study}.toml", EXPERIMENTS / "quick" / f"{study}.toml"):
+            cfg = load_spec(p)
+            assert cfg.study == study, p
+            check_graph(plan_jobs(cfg, ctx(task=cfg.task, corrections=None)))
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_each_variant_has_one_arm_per_seed_and_a_matched_base(study):
+    cfg = AblationConfig(study=study, seeds=2, rounds=3)
+    jobs = plan_jobs(cfg, ctx())
+    check_graph(jobs)
+    arms = [j for j in jobs if j.is_arm]
+    for v in study_variants(study, 3):
+        assert sorted(j.seed for j in arms if j.variant == v) == [0, 1], v
+    bases = {j.variant for j in arms if j.variant.startswith("base")}
+    for j in arms:
+        if not j.variant.startswith("base"):
+            assert j.params["matched"] in bases
+    # every arm of a repeat is evaluated with that repeat's seed (same cases for all arms)
+    assert all(j.seed in (0, 1) for j in arms)
+
+
+def test_shared_store_studies_share_one_labelled_store():
+    jobs = plan_jobs(AblationConfig(study="sampling"), ctx())
+    j = by_name(jobs)
+    assert [x.kind for x in jobs].count("labels") == 1
+    assert j["labels-whole-episode"].params["source"] == "/s/corr.zarr"
+    samplers = {
+        j[f"{v}-s0"].params["options"]["sampler"] for v in ("uniform", "around-onset", "post-onset")
+    }
+    assert samplers == {"uniform", "around-onset", "post-onset"}
+    # --episodes collects a fresh shared batch instead
+    jobs = plan_jobs(AblationConfig(study="sampling", episodes=8), ctx(corrections=None))
+    assert by_name(jobs)["collect-shared"].params["episodes"] == 8
+
+
+def test_decomposition_labels_one_store_both_ways_and_needs_whole_episodes():
+    jobs = by_name(
+        plan_jobs(AblationConfig(study="decomposition", episodes=10), ctx(corrections=None))
+    )
+    assert jobs["collect-shared"].params["whole_episode"] == 3
+    assert jobs["labels-whole-episode"].params["require_whole_episode"]
+    assert jobs["zero-label-s0"].deps == ("labels-zero-label",)
+    assert jobs["whole-episode-s0"].params["options"]["strategy"] == "whole-episode"
+
+
+def test_update_method_retrain_reads_demos_and_the_base_architecture():
+    c = ctx()
+    c.base_model = {"down_dims": [16, 32]}
+    jobs = by_name(plan_jobs(AblationConfig(study="update-method"), c))
+    assert jobs["retrain-s0"].params["data"][0] == "/s/demos.zarr"
+    assert jobs["retrain-s0"].params["model"] == {"down_dims": [16, 32]}
+    assert "options" not in jobs["finetune-kl-s0"].params
+    assert jobs["residual-s0"].params["method"] == "residual"
+
+
+def test_correction_method_collects_per_method_and_offline_is_zero_labelled():
+    jobs = by_name(plan_jobs(AblationConfig(study="correction-method", seeds=1, episodes=4), ctx()))
+    assert {jobs[f"collect-{m}-s0"].params["mode"] for m in ("delta", "takeover", "offline")} == {
+        "delta",
+        "takeover",
+        "offline",
+    }
+    assert jobs["labels-offline-s0"].params["strategy"] == "zero-label"
+    assert "offline" in jobs["labels-takeover-s0"].params["modes"]
+    assert jobs["collect-takeover-s0"].params["whole_episode"] == 0
+
+
+def test_tracking_collects_per_law_and_decomposes_with_both_lookaheads():
+    jobs = by_name(plan_jobs(AblationConfig(study="tracking", episodes=4), ctx()))
+    assert jobs["collect-eq1-s0"].params["law"] == "eq1"
+    assert jobs["labels-eq1-la0-s0"].params["lookahead_ms"] == 0.0
+    assert jobs["labels-eq2-la-est-s0"].params["lookahead_ms"] == "auto"
+    assert jobs["eq1-lookahead-s0"].deps == ("labels-eq1-la-est-s0",)
+    assert jobs["eq1-s0"].params["law"] == "eq1" and jobs["eq1-s0"].params["matched"] == "base-eq1"
+    assert jobs["base-eq2-s0"].params["law"] == "eq2"
+
+
+def test_batch_and_multi_batch_plans():
+    jobs = by_name(
+        plan_jobs(AblationConfig(study="batch-size", episodes=50, cumulative=False), ctx())
+    )
+    small, one = jobs["small-batches-s0"].params, jobs["one-batch-s0"].params
+    assert (small["warmup"], small["batch_size"], small["rounds"]) == (20, 10, 4)
+    assert (one["batch_size"], one["rounds"]) == (50, 1) and small["cumulative"] is False
+    jobs = by_name(plan_jobs(AblationConfig(study="multi-batch", rounds=3), ctx()))
+    assert jobs["dagger-s0"].params["rounds"] == 3
+    assert [jobs[f"{v}-s0"].params["residual"] for v in ("1-batch", "2-batches", "3-batches")] == [
+        f"@dagger-s0.models.{r}" for r in range(3)
+    ]
+
+
+def test_variant_subset_prunes_unneeded_preparation():
+    cfg = AblationConfig(study="main-comparison", variants=["takeover/retrain"])
+    jobs = plan_jobs(cfg, ctx())
+    assert {j.name for j in jobs} == {
+        "base-s0",
+        "collect-takeover-s0",
+        "labels-takeover-s0",
+        "takeover-retrain-s0",
+    }
+
+
+def test_bad_specs_name_the_key_and_the_valid_ones(tmp_path):
+    def spec(text):
+        p = tmp_path / "s.toml"
+        p.write_text(text)
+        return p
+
+    with pytest.raises(SpecError, match=r"unknown key 'epochs'.*valid: study.*\[train\]"):
+        load_spec(spec('study = "sampling"\nepochs = 3\n'))
+    with pytest.raises(SpecError, match=r"belongs in the \[sizes\] section"):
+        load_spec(spec('study = "sampling"\neval_episodes = 3\n'))
+    with pytest.raises(
+        SpecError, match=r"unknown key train\.lr; valid keys in \[train\]: residual_epochs"
+    ):
+        load_spec(spec('study = "sampling"\n[train]\nlr = 0.1\n'))
+    with pytest.raises(SpecError, match=r"sizes\.episodes must be a int"):
+        load_spec(spec('study = "sampling"\n[sizes]\nepisodes = "ten"\n'))
+    with pytest.raises(SpecError, match=r"unknown ablation 'sample'; valid: sampling"):
+        load_spec(spec('study = "sample"\n'))
+    with pytest.raises(SpecError, match=r"missing key 'study'"):
+        load_spec(spec("seeds = 2\n"))
+    with pytest.raises(
+        SpecError, match=r"unknown variant\(s\) 'fast'.*valid: uniform, around-onset, post-onset"
+    ):
+        load_spec(spec('study = "sampling"\nvariants = ["fast"]\n'))
+    with pytest.raises(SpecError, match="not valid TOML"):
+        load_spec(spec("study = \n"))
+
+
+def test_cli_reports_a_bad_spec_and_a_missing_ray_clearly(tmp_path, monkeypatch):
+    import sys
+
+    from crdagger.cli.main import app
+
+    def out(r):  # rich wraps long lines
+        return " ".join(r.output.split())
+
+    p = tmp_path / "bad.toml"
+    p.write_text('study = "sampling"\n[sizes]\nepisodez = 3\n')
+    r = CliRunner().invoke(app, ["ablate", "--spec", str(p)])
+    assert r.exit_code == 2 and "unknown key sizes.episodez" in out(r) and "eval_episodes" in out(r)
+    r = CliRunner().invoke(
+        app, ["ablate", "policy-head", "--spec", str(EXPERIMENTS / "sampling.toml")]
+    )
+    assert r.exit_code == 2 and "'sampling' spec, not 'policy-head'" in out(r)
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    r = CliRunner().invoke(app, ["ablate", "sampling", "--executor", "ray", "--no-track"])
+    assert r.exit_code == 2 and "pip install ray" in out(r)

@@ -1,0 +1,148 @@
+"""Ablations end to end in a tiny configuration (real collection, training, evaluation, MLflow).
+
+Run here: sampling (2 worker processes, tracked: nothing lost; then --resume), policy-head
+(a failing child, then --resume reruns only it), update-method and batch-size. The other studies
+are covered by their planning and spec tests (test_ablate_plan.py): they only recombine these
+job kinds (collect, labels, dagger, train-eval, eval).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from crdagger.studies.ablate import run_ablation
+from crdagger.studies.specs import AblationConfig
+from crdagger.tracking import get_tracker
+
+TINY = {
+    "task": "gear-insert",
+    "eval_episodes": 1,
+    "episode_s": 2.0,
+    "residual_epochs": 1,
+    "retrain_epochs": 1,
+    "finetune_epochs": 1,
+    "max_steps": 2,
+    "batch_size": 32,
+    "strategy": "zero-label",
+}
+
+
+def tiny(study, **kw):
+    return AblationConfig(study=study, **{**TINY, **kw})
+
+
+def children(db: Path, parent_id: str):
+    con = sqlite3.connect(db)
+    try:
+        rows = con.execute(
+            "select r.run_uuid, r.name, r.status from runs r join tags t on t.run_uuid = r.run_uuid "
+            "where t.key = 'mlflow.parentRunId' and t.value = ?",
+            (parent_id,),
+        ).fetchall()
+        metrics = {
+            rid: {
+                k
+                for (k,) in con.execute(
+                    "select distinct key from metrics where run_uuid = ?", (rid,)
+                )
+            }
+            for rid, _, _ in rows
+        }
+    finally:
+        con.close()
+    return {name: (status, metrics[rid]) for rid, name, status in rows}, len(rows)
+
+
+def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
+    res = run_ablation(tiny("sampling", workers=2), get_tracker())
+    assert not res.failed
+    expected = {"labels-zero-label", "base-s0", "uniform-s0", "around-onset-s0", "post-onset-s0"}
+    runs, n = children(home / "data" / "mlflow.db", res.parent_run_id)
+    assert set(runs) == expected and n == len(expected)  # each child exactly once
+    for name, (status, keys) in runs.items():
+        assert status == "FINISHED", name
+        assert "wall_s" in keys, name
+        if name != "labels-zero-label":
+            assert {"eval.success", "eval.fully_seated", "eval.aligned_over_axis"} <= keys, name
+    assert {"train.best_val_loss", "train.n_train_samples"} <= runs["post-onset-s0"][1]
+    assert list(res.summary["arm"]) == ["base", "uniform", "around-onset", "post-onset"]
+    assert (res.summary["n"] == 1).all() and set(res.summary["matched_base"].dropna()) == {"base"}
+    for f in ("stagewise.png", "summary.csv", "per-seed.csv", "stagewise.csv"):
+        assert (res.report_dir / f).stat().st_size > 0
+    assert res.report_dir == home / "reports" / "ablate-sampling"
+
+    again = run_ablation(tiny("sampling", workers=2), get_tracker(), resume=True)
+    assert again.ran == [] and set(again.reused) == expected
+    assert again.parent_run_id == res.parent_run_id and again.directory == res.directory
+    assert children(home / "data" / "mlflow.db", res.parent_run_id)[1] == len(expected)
+
+
+def test_policy_head_resume_reruns_only_the_failed_child(home, monkeypatch):
+    from crdagger.studies import ablate
+
+    real = ablate.JOB_KINDS["train-eval"]
+
+    def flaky(job, *a):
+        if job.variant == "flow":
+            raise RuntimeError("injected failure")
+        return real(job, *a)
+
+    monkeypatch.setitem(ablate.JOB_KINDS, "train-eval", flaky)
+    first = run_ablation(tiny("policy-head"), get_tracker())
+    assert set(first.failed) == {"flow-s0"} and "injected failure" in first.failed["flow-s0"]
+    assert set(first.summary["arm"]) == {"base", "mlp", "gaussian"}
+    runs, _ = children(home / "data" / "mlflow.db", first.parent_run_id)
+    assert runs["flow-s0"][0] == "FAILED" and runs["mlp-s0"][0] == "FINISHED"
+
+    monkeypatch.setitem(ablate.JOB_KINDS, "train-eval", real)
+    second = run_ablation(tiny("policy-head"), get_tracker(), resume=True)
+    assert second.ran == ["flow-s0"] and not second.failed
+    assert list(second.summary["arm"]) == ["base", "mlp", "gaussian", "flow"]
+
+
+def test_update_method_every_method_end_to_end(home):
+    res = run_ablation(tiny("update-method"), get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    assert list(res.summary["arm"]) == [
+        "base",
+        "compliant-residual",
+        "residual",
+        "retrain",
+        "finetune",
+        "finetune-kl",
+    ]
+    per = res.per_seed
+    assert (per.groupby("arm")["n"].first() == 1).all()
+
+
+def test_batch_size_one_batch_vs_small_batches(home):
+    res = run_ablation(
+        tiny("batch-size", episodes=2, rounds=1, whole_episode=0), get_tracker(no_track=True)
+    )
+    assert not res.failed, res.failed
+    assert list(res.summary["arm"]) == ["base", "one-batch", "small-batches"]
+    import json
+
+    state = json.loads((res.directory / "state.json").read_text())["outputs"]
+    assert (
+        len(state["one-batch-s0"]["models"]) == 1 and len(state["small-batches-s0"]["models"]) == 2
+    )
+
+
+def test_ray_executor_runs_jobs_and_returns_errors(home):
+    pytest.importorskip("ray")
+    import os
+
+    from crdagger.studies.executors import RayExecutor
+
+    ex = RayExecutor(2)
+    try:
+        ok, bad = ex.submit(os.getenv, "CRDAGGER_HOME"), ex.submit(int, "not a number")
+        got = {h: (success, v) for h, success, v in (ex.wait_one(), ex.wait_one())}
+    finally:
+        ex.close()
+    assert got[ok] == (True, str(home))  # workers see the driver's workspace
+    assert got[bad][0] is False and "not a number" in str(got[bad][1])
