@@ -18,6 +18,7 @@ def pipeline(
     eval_episodes: Annotated[int | None, typer.Option(help="Test rollouts per arm (default: all test cases).")] = None,
     workers: Annotated[int, typer.Option(help="Evaluation worker processes.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of every step.")] = 0,
+    spec: Annotated[Path | None, typer.Option(help="A pipeline spec (TOML, e.g. experiments/pipeline.toml); options given here override it.")] = None,
     resume: Annotated[Path | None, typer.Option(help="Resume this pipeline directory (default: the latest unfinished one of the task).")] = None,
     fresh: Annotated[bool, typer.Option("--fresh", help="Start a new pipeline even if an unfinished one exists.")] = False,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log to MLflow.")] = False,
@@ -32,11 +33,13 @@ def pipeline(
         PipelineConfig,
         PipelineState,
         latest_state,
+        load_pipeline_spec,
         new_state,
         run_pipeline,
     )
     from crdagger.tracking import get_tracker
 
+    task_given = task
     task = task or workspace.default_task()
     try:
         get_task(task)
@@ -44,7 +47,11 @@ def pipeline(
         fail(str(e.args[0]))
     over = {k: v for k, v in {"demos": demos, "corrections": corrections, "eval_episodes": eval_episodes, "workers": workers, "seed": seed}.items() if v is not None}
     try:
-        cfg = PipelineConfig.quick(task, **over) if quick else PipelineConfig(task=task, **over)
+        if spec is not None:
+            cfg = load_pipeline_spec(spec, task=task_given, **{k: v for k, v in over.items() if k not in ("workers", "seed")})
+            task = cfg.task
+        else:
+            cfg = PipelineConfig.quick(task, **over) if quick else PipelineConfig(task=task, **over)
     except ValueError as e:
         fail(str(e))
     if resume is not None:

@@ -42,3 +42,27 @@ def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
     assert set(final) == {"base + compliant residual", "base"}
     children = get_tracker().children(d["parent_run_id"])
     assert {f"{s}-gear-insert" for s in STEPS} <= set(children)
+
+
+def test_pipeline_spec_is_validated(tmp_path):
+    from crdagger.studies.pipeline import load_pipeline_spec
+
+    good = tmp_path / "p.toml"
+    good.write_text('task = "book-flip"\nquick = true\ndemos = 7\n')
+    cfg = load_pipeline_spec(good)
+    assert (cfg.task, cfg.demos, cfg.corrections) == ("book-flip", 7, 12)
+    assert cfg.whole_episode == 0  # book-flip decomposes with zero-label
+    bad = tmp_path / "b.toml"
+    bad.write_text('task = "gear-insert"\ndemo = 3\n')
+    r = CliRunner().invoke(app, ["pipeline", "--spec", str(bad), "--no-track"])
+    assert r.exit_code == 2 and "unknown keys ['demo']" in r.output
+
+
+def test_repo_pipeline_specs_parse():
+    from pathlib import Path
+
+    from crdagger.studies.pipeline import load_pipeline_spec
+
+    root = Path(__file__).resolve().parents[2] / "experiments"
+    assert load_pipeline_spec(root / "pipeline.toml").demos == 150
+    assert load_pipeline_spec(root / "quick" / "pipeline.toml").demos == 40

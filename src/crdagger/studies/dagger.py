@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crdagger import workspace
+from crdagger.runtime.episode import RuntimeConfig
 from crdagger.training.fit import FitConfig
 
 
@@ -34,6 +35,8 @@ class DaggerConfig:
     """Residual options (sampler, head, strategy, lookahead_ms)."""
     fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30))
     seed: int = 0
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """Loop settings of the collection (control law, servo model, episode length)."""
 
     def __post_init__(self):
         if self.rounds < 1 or self.batch_size < 1 or (self.warmup is not None and self.warmup < 1):
@@ -81,6 +84,7 @@ def run_dagger(
             episodes=n,
             whole_episode=min(cfg.whole_episode, n),
             seed=cfg.seed + 1000 * r,
+            runtime=cfg.runtime,
         )
 
         def collect(run, ccfg=ccfg, store=store, n=n):

@@ -66,6 +66,32 @@ class PipelineConfig:
         )
 
 
+def load_pipeline_spec(path, **overrides) -> PipelineConfig:
+    """A pipeline spec: TOML with top-level keys named as :class:`PipelineConfig` fields
+    (``task``, ``demos``, ...) and an optional ``quick = true``; unknown keys are refused."""
+    import dataclasses
+    import tomllib
+
+    p = Path(path)
+    try:
+        doc = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"pipeline spec {p} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"pipeline spec {p} is not valid TOML: {e}") from None
+    doc = {k: v for k, v in doc.items() if k not in ("description",)}
+    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
+    unknown = sorted(set(doc) - fields - {"quick"})
+    if unknown:
+        raise ValueError(f"pipeline spec {p}: unknown keys {unknown}; valid: quick, {', '.join(sorted(fields))}")
+    quick = bool(doc.pop("quick", False))
+    doc.update({k: v for k, v in overrides.items() if v is not None})
+    if "task" not in doc:
+        raise ValueError(f"pipeline spec {p} needs a task")
+    task = doc.pop("task")
+    return PipelineConfig.quick(task, **doc) if quick else PipelineConfig(task=task, **doc)
+
+
 @dataclass
 class PipelineState:
     directory: Path
