@@ -55,7 +55,7 @@ def test_pipeline_spec_is_validated(tmp_path):
     bad = tmp_path / "b.toml"
     bad.write_text('task = "gear-insert"\ndemo = 3\n')
     r = CliRunner().invoke(app, ["pipeline", "--spec", str(bad), "--no-track"])
-    assert r.exit_code == 2 and "unknown keys ['demo']" in r.output
+    assert r.exit_code == 2 and "unknown keys ['demo']" in " ".join(r.output.split())
 
 
 def test_repo_pipeline_specs_parse():
