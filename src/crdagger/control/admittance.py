@@ -16,8 +16,9 @@ as absolute, so we use near-critical absolute damping (50 N·s/m, 5 N·m·s/rad,
 inertia of 0.05 kg·m²) — the values the project's prototypes ran with (DESIGN.md §8). Free
 jogging (take-over) keeps the authors' run/jog damping ratio (~0.4).
 
-Why hand-written numpy: this runs 500 times per simulated second inside every rollout; the step
-is kept to a few dozen small-array operations with no scipy calls (see benchmarks/).
+Why hand-written plain-float algebra: this runs 500 times per simulated second inside every
+rollout. On 3-vectors and 3x3 matrices numpy's per-call overhead dominates, so the step works on
+Python floats and nested lists (3x faster than the numpy version it replaced; see benchmarks/).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from crdagger.control.so3 import exp_so3, log_so3
+from crdagger.control.so3 import log_so3
 
 Law = Literal["eq1", "eq2"]
 
@@ -133,21 +134,23 @@ class AdmittanceController:
     def __init__(self, config: AdmittanceConfig | None = None):
         self.config = config or AdmittanceConfig()
         c = self.config
-        self._K = c.stiffness.copy()
-        self._D = c.damping.copy()
-        self._inv_M = 1.0 / c.inertia
+        self._K = c.stiffness.tolist()
+        self._D = c.damping.tolist()
+        self._inv_M = (1.0 / c.inertia).tolist()
+        self._lo = c.workspace_min_m.tolist()
+        self._hi = c.workspace_max_m.tolist()
         self.jogging = False
         self.fault: str | None = None
-        self._p = np.zeros(3)
-        self._R = np.eye(3)
-        self._v = np.zeros(6)  # body twist [v, w]
+        # State as plain Python floats (see the module docstring): position, rotation rows,
+        # body twist [v, w].
+        self._p = [0.0, 0.0, 0.0]
+        self._R = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        self._v = [0.0] * 6
         # The previous reference, for eq. 2's finite difference and the jump check.
-        self._p_ref_prev = np.zeros(3)
-        self._R_ref_prev = np.eye(3)
+        self._p_ref_prev = [0.0, 0.0, 0.0]
+        self._R_ref_prev = self._R
         self._have_ref_prev = False
         self._T_out = np.eye(4)
-        self._spring = np.zeros(6)
-        self._damp_v = np.zeros(6)
         self._steps = 0
 
     # -- state -------------------------------------------------------------------------------
@@ -155,9 +158,9 @@ class AdmittanceController:
         T_start = np.asarray(T_start, dtype=float)
         if T_start.shape != (4, 4) or not np.all(np.isfinite(T_start)):
             raise ValueError("reset pose must be a finite (4, 4) transform")
-        self._p = T_start[:3, 3].copy()
-        self._R = T_start[:3, :3].copy()
-        self._v[:] = 0.0
+        self._p = T_start[:3, 3].tolist()
+        self._R = T_start[:3, :3].tolist()
+        self._v = [0.0] * 6
         self._have_ref_prev = False
         self.fault = None
 
@@ -171,14 +174,14 @@ class AdmittanceController:
     @property
     def twist(self) -> np.ndarray:
         """Current body twist ``(6,)`` [m/s, rad/s] in the tool frame (a copy)."""
-        return self._v.copy()
+        return np.array(self._v)
 
     def set_jogging(self, on: bool) -> None:
         """Free-jogging (take-over): K = 0 and low damping, so the human alone moves the tool."""
         self.jogging = bool(on)
         c = self.config
-        self._K = np.zeros(6) if on else c.stiffness.copy()
-        self._D = c.jog_damping.copy() if on else c.damping.copy()
+        self._K = [0.0] * 6 if on else c.stiffness.tolist()
+        self._D = c.jog_damping.tolist() if on else c.damping.tolist()
         # The reference is ignored while jogging; restart its finite difference afterwards.
         self._have_ref_prev = False
 
@@ -188,17 +191,17 @@ class AdmittanceController:
             k = _vec6(stiffness, "stiffness")
             if np.any(k < 0):
                 raise ValueError(f"stiffness must be >= 0, got {k.tolist()}")
-            self._K = k
+            self._K = k.tolist()
         if damping is not None:
             d = _vec6(damping, "damping")
             if np.any(d <= 0):
                 raise ValueError(f"damping must be > 0, got {d.tolist()}")
-            self._D = d
+            self._D = d.tolist()
 
     def _hold(self, reason: str) -> np.ndarray:
         if self.fault is None:
             self.fault = reason
-        self._v[:] = 0.0
+        self._v = [0.0] * 6
         self._T_out[:3, :3], self._T_out[:3, 3] = self._R, self._p
         return self._T_out
 
@@ -218,78 +221,161 @@ class AdmittanceController:
         if self.fault is not None:
             return self._hold(self.fault)
         c = self.config
-        f2 = float(wrench_ext[0] ** 2 + wrench_ext[1] ** 2 + wrench_ext[2] ** 2)
-        t2 = float(wrench_ext[3] ** 2 + wrench_ext[4] ** 2 + wrench_ext[5] ** 2)
+        w = wrench_ext.tolist() if isinstance(wrench_ext, np.ndarray) else list(wrench_ext)
+        f2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        t2 = w[3] * w[3] + w[4] * w[4] + w[5] * w[5]
         if not (math.isfinite(f2) and math.isfinite(t2)):
             return self._hold("non-finite external wrench")
         if f2 > c.max_wrench_force_n**2 or t2 > c.max_wrench_torque_nm**2:
             return self._hold(
                 f"external wrench out of range (|f| {math.sqrt(f2):.1f} N, |tau| {math.sqrt(t2):.1f} N·m)"
             )
-        if wrench_ref is not None and not math.isfinite(float(wrench_ref @ wrench_ref)):
-            return self._hold("non-finite reference wrench")
-        p_ref = T_ref[:3, 3]
-        R_ref = T_ref[:3, :3]
-        if not math.isfinite(float(T_ref.sum())):
+        if wrench_ref is not None:
+            wr = wrench_ref.tolist() if isinstance(wrench_ref, np.ndarray) else list(wrench_ref)
+            if not math.isfinite(sum(x * x for x in wr)):
+                return self._hold("non-finite reference wrench")
+            w = [w[i] - wr[i] for i in range(6)]
+        T = T_ref.tolist() if isinstance(T_ref, np.ndarray) else T_ref
+        r0, r1, r2 = T[0], T[1], T[2]
+        if not math.isfinite(sum(r0) + sum(r1) + sum(r2)):
             return self._hold("non-finite reference pose")
+        p_ref = [r0[3], r1[3], r2[3]]
+        R_ref = [r0[:3], r1[:3], r2[:3]]
 
-        R, dt = self._R, c.dt_s
-        Rt = R.T
-        F = wrench_ext if wrench_ref is None else wrench_ext - wrench_ref
-        acc = F * self._inv_M  # a fresh array, updated in place below
-        K, D, v = self._K, self._D, self._v
+        R, p, v, dt = self._R, self._p, self._v, c.dt_s
+        K, D, iM = self._K, self._D, self._inv_M
+        acc = [w[i] * iM[i] for i in range(6)]
         if not self.jogging:
-            spring = self._spring
-            spring[:3] = K[:3] * (Rt @ (p_ref - self._p))
-            spring[3:] = K[3:] * log_so3(Rt @ R_ref)
-            fs = math.sqrt(float(spring[:3] @ spring[:3]))
+            # Spring in the tool frame: R^T (p_ref - p) and log(R^T R_ref).
+            e = [p_ref[0] - p[0], p_ref[1] - p[1], p_ref[2] - p[2]]
+            sp = _mtv(R, e)
+            sf = [K[0] * sp[0], K[1] * sp[1], K[2] * sp[2]]
+            er = _log(_mtm(R, R_ref))
+            st = [K[3] * er[0], K[4] * er[1], K[5] * er[2]]
+            fs = math.sqrt(sf[0] * sf[0] + sf[1] * sf[1] + sf[2] * sf[2])
             if fs > c.max_spring_force_n:
-                spring[:3] *= c.max_spring_force_n / fs
-            ts = math.sqrt(float(spring[3:] @ spring[3:]))
+                k = c.max_spring_force_n / fs
+                sf = [sf[0] * k, sf[1] * k, sf[2] * k]
+            ts = math.sqrt(st[0] * st[0] + st[1] * st[1] + st[2] * st[2])
             if ts > c.max_spring_torque_nm:
-                spring[3:] *= c.max_spring_torque_nm / ts
-            damp_v = self._damp_v
-            np.negative(v, out=damp_v)
+                k = c.max_spring_torque_nm / ts
+                st = [st[0] * k, st[1] * k, st[2] * k]
+            dv = [-x for x in v]
             if self._have_ref_prev:
-                dp = p_ref - self._p_ref_prev
-                dth = log_so3(self._R_ref_prev.T @ R_ref)
-                if float(dp @ dp) > c.max_reference_jump_m**2 or float(dth @ dth) > c.max_reference_jump_rad**2:
+                pp = self._p_ref_prev
+                dp = [p_ref[0] - pp[0], p_ref[1] - pp[1], p_ref[2] - pp[2]]
+                dth = _log(_mtm(self._R_ref_prev, R_ref))
+                dp2 = dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]
+                dth2 = dth[0] * dth[0] + dth[1] * dth[1] + dth[2] * dth[2]
+                if dp2 > c.max_reference_jump_m**2 or dth2 > c.max_reference_jump_rad**2:
                     return self._hold(
-                        f"reference jumped {1000 * math.sqrt(float(dp @ dp)):.1f} mm / "
-                        f"{math.degrees(math.sqrt(float(dth @ dth))):.1f} deg in one step"
+                        f"reference jumped {1000 * math.sqrt(dp2):.1f} mm / "
+                        f"{math.degrees(math.sqrt(dth2)):.1f} deg in one step"
                     )
                 if c.law == "eq2":
                     # v_ref by finite difference, rotated from world (translation) and the
                     # previous reference frame (rotation) into the current tool frame.
-                    damp_v[:3] += Rt @ dp / dt
-                    damp_v[3:] += Rt @ (self._R_ref_prev @ dth) / dt
-            self._p_ref_prev[:] = p_ref
-            self._R_ref_prev[:] = R_ref
+                    vt = _mtv(R, dp)
+                    wt = _mtv(R, _mv(self._R_ref_prev, dth))
+                    idt = 1.0 / dt
+                    for i in range(3):
+                        dv[i] += vt[i] * idt
+                        dv[3 + i] += wt[i] * idt
+            self._p_ref_prev = p_ref
+            self._R_ref_prev = R_ref
             self._have_ref_prev = True
-            spring += D * damp_v
-            spring *= self._inv_M
-            acc += spring
+            s6 = sf + st
+            for i in range(6):
+                acc[i] += (s6[i] + D[i] * dv[i]) * iM[i]
         else:
-            acc -= D * v * self._inv_M
+            for i in range(6):
+                acc[i] -= D[i] * v[i] * iM[i]
 
-        v += acc * dt
-        sp = math.sqrt(float(v[:3] @ v[:3]))
-        if sp > c.max_speed_m_s:
-            v[:3] *= c.max_speed_m_s / sp
-        wn = math.sqrt(float(v[3:] @ v[3:]))
+        v = [v[i] + acc[i] * dt for i in range(6)]
+        sp2 = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        if sp2 > c.max_speed_m_s:
+            k = c.max_speed_m_s / sp2
+            v[0], v[1], v[2] = v[0] * k, v[1] * k, v[2] * k
+        wn = math.sqrt(v[3] * v[3] + v[4] * v[4] + v[5] * v[5])
         if wn > c.max_angular_speed_rad_s:
-            v[3:] *= c.max_angular_speed_rad_s / wn
-        p = self._p + R @ v[:3] * dt
-        lo, hi = c.workspace_min_m, c.workspace_max_m
-        if (p < lo).any() or (p > hi).any():
-            p = np.clip(p, lo, hi)
-            v[:3] = 0.0  # stop at the boundary rather than push through it
-        self._p = p
-        self._R = R @ exp_so3(v[3:] * dt)
+            k = c.max_angular_speed_rad_s / wn
+            v[3], v[4], v[5] = v[3] * k, v[4] * k, v[5] * k
+        dpw = _mv(R, v[:3])
+        p = [p[0] + dpw[0] * dt, p[1] + dpw[1] * dt, p[2] + dpw[2] * dt]
+        lo, hi = self._lo, self._hi
+        if any(p[i] < lo[i] or p[i] > hi[i] for i in range(3)):
+            p = [min(max(p[i], lo[i]), hi[i]) for i in range(3)]
+            v[0] = v[1] = v[2] = 0.0  # stop at the boundary rather than push through it
+        self._p, self._v = p, v
+        R = _mm(R, _exp((v[3] * dt, v[4] * dt, v[5] * dt)))
         self._steps += 1
         if self._steps % 500 == 0:  # keep R orthonormal against round-off drift
-            u, _, vt = np.linalg.svd(self._R)
-            self._R = u @ vt
+            u, _, vt_ = np.linalg.svd(np.array(R))
+            R = (u @ vt_).tolist()
+        self._R = R
         out = self._T_out
-        out[:3, :3], out[:3, 3] = self._R, self._p
+        out[:3, :3], out[:3, 3] = R, p
         return out
+
+
+# Small-matrix algebra on nested lists: the 500 Hz step is ~40 of these operations, and at this
+# size plain floats are several times faster than numpy's per-call overhead (benchmarks/).
+def _mv(A, x):
+    return [
+        A[0][0] * x[0] + A[0][1] * x[1] + A[0][2] * x[2],
+        A[1][0] * x[0] + A[1][1] * x[1] + A[1][2] * x[2],
+        A[2][0] * x[0] + A[2][1] * x[1] + A[2][2] * x[2],
+    ]
+
+
+def _mtv(A, x):
+    return [
+        A[0][0] * x[0] + A[1][0] * x[1] + A[2][0] * x[2],
+        A[0][1] * x[0] + A[1][1] * x[1] + A[2][1] * x[2],
+        A[0][2] * x[0] + A[1][2] * x[1] + A[2][2] * x[2],
+    ]
+
+
+def _mm(A, B):
+    return [
+        [A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)]
+        for i in range(3)
+    ]
+
+
+def _mtm(A, B):
+    """A^T B."""
+    return [
+        [A[0][i] * B[0][j] + A[1][i] * B[1][j] + A[2][i] * B[2][j] for j in range(3)]
+        for i in range(3)
+    ]
+
+
+def _log(R):
+    """Rotation vector of a rotation given as nested lists (as :func:`log_so3`)."""
+    vx, vy, vz = R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1]
+    c = max(-1.0, min(1.0, 0.5 * (R[0][0] + R[1][1] + R[2][2] - 1.0)))
+    s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)
+    th = math.atan2(s, c)
+    if th < 1e-6:
+        k = 0.5 + th * th / 12.0
+    elif th < math.pi - 1e-4:
+        k = th / (2.0 * s)
+    else:
+        return log_so3(np.array(R)).tolist()
+    return [k * vx, k * vy, k * vz]
+
+
+def _exp(w):
+    x, y, z = w
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return [
+        [1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
+        [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
+        [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)],
+    ]

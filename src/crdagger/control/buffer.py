@@ -55,7 +55,9 @@ class TimedPoseBuffer:
         times = np.asarray(times, dtype=float)
         poses = np.asarray(poses, dtype=float)
         if times.ndim != 1 or poses.shape != (len(times), 4, 4):
-            raise ValueError(f"chunk shapes must be (N,) and (N, 4, 4), got {times.shape}, {poses.shape}")
+            raise ValueError(
+                f"chunk shapes must be (N,) and (N, 4, 4), got {times.shape}, {poses.shape}"
+            )
         k = bisect.bisect_left(self._t, float(times[0]))
         del self._t[k:], self._T[k:]
         for t, T in zip(times, poses, strict=True):
