@@ -66,6 +66,7 @@ from typing import Any
 
 from crdagger import workspace
 from crdagger.studies.specs import AblationConfig, SpecError
+from crdagger.studies.state import StudyState
 
 __all__ = [
     "AblationResult",
@@ -908,46 +909,8 @@ def run_job(payload: dict[str, Any]) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------ the driver
 
 
-@dataclass
-class AblationState:
-    """``state.json`` of one study: its config, parent run and every finished job's outputs."""
-
-    directory: Path
-    config: dict[str, Any]
-    parent_run_id: str | None = None
-    outputs: dict[str, dict] = field(default_factory=dict)
-    failed: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def file(self) -> Path:
-        return self.directory / "state.json"
-
-    def save(self) -> None:
-        tmp = self.file.with_suffix(".tmp")
-        tmp.write_text(
-            json.dumps(
-                {
-                    "config": self.config,
-                    "parent_run_id": self.parent_run_id,
-                    "outputs": self.outputs,
-                    "failed": self.failed,
-                },
-                indent=2,
-                default=str,
-            )
-        )
-        tmp.replace(self.file)
-
-    @classmethod
-    def load(cls, directory: Path) -> AblationState:
-        d = json.loads((directory / "state.json").read_text())
-        return cls(
-            directory,
-            d["config"],
-            d.get("parent_run_id"),
-            d.get("outputs", {}),
-            d.get("failed", {}),
-        )
+class AblationState(StudyState):
+    """``state.json`` of one study (see :class:`~crdagger.studies.state.StudyState`)."""
 
 
 def _states_dir() -> Path:
@@ -1035,7 +998,7 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
             )
         d = _states_dir() / f"{cfg.study}-{task}-{workspace.stamp()}"
         d.mkdir(parents=True)
-        state = AblationState(d, cfg.identity())
+        state = AblationState(directory=d, config=cfg.identity())
         state.save()
     ctx = resolve_context(cfg, state.directory)
     jobs = plan_jobs(cfg, ctx)

@@ -13,12 +13,12 @@ rollouts per arm).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from crdagger import workspace
+from crdagger.studies.state import StudyState
 
 STEPS = ("demos", "base", "eval-base", "corrections", "residual", "eval", "report")
 
@@ -92,37 +92,8 @@ def load_pipeline_spec(path, **overrides) -> PipelineConfig:
     return PipelineConfig.quick(task, **doc) if quick else PipelineConfig(task=task, **doc)
 
 
-@dataclass
-class PipelineState:
-    directory: Path
-    config: dict
-    outputs: dict = field(default_factory=dict)
-    """step -> {"path": ..., "run_id": ..., "summary": {...}}"""
-    parent_run_id: str | None = None
-
-    @property
-    def file(self) -> Path:
-        return self.directory / "state.json"
-
-    def save(self) -> None:
-        tmp = self.file.with_suffix(".tmp")
-        tmp.write_text(
-            json.dumps(
-                {
-                    "config": self.config,
-                    "outputs": self.outputs,
-                    "parent_run_id": self.parent_run_id,
-                },
-                indent=2,
-                default=str,
-            )
-        )
-        tmp.replace(self.file)
-
-    @classmethod
-    def load(cls, directory: Path) -> PipelineState:
-        d = json.loads((directory / "state.json").read_text())
-        return cls(directory, d["config"], d.get("outputs", {}), d.get("parent_run_id"))
+class PipelineState(StudyState):
+    """``state.json`` of one pipeline (see :class:`~crdagger.studies.state.StudyState`)."""
 
     @property
     def done(self) -> bool:
@@ -140,7 +111,7 @@ def latest_state(task: str) -> PipelineState | None:
 def new_state(cfg: PipelineConfig) -> PipelineState:
     d = workspace.data_dir() / "pipelines" / f"{cfg.task}-{workspace.stamp()}"
     d.mkdir(parents=True)
-    st = PipelineState(d, asdict(cfg))
+    st = PipelineState(directory=d, config=asdict(cfg))
     st.save()
     return st
 

@@ -123,13 +123,32 @@ def ensure_labels(store_path: Path, strategy: str, lookahead_ms: float | str = "
     return EpisodeStore.open(store_path)
 
 
+def _existing_lookahead(paths) -> float | None:
+    from crdagger.data.store import EpisodeStore
+
+    for p in paths:
+        cfg = (EpisodeStore.open(p).labels_info() or {}).get("config") or {}
+        if "lookahead_ms" in cfg:
+            return float(cfg["lookahead_ms"])
+    return None
+
+
 def run_residual_method(request, callbacks):
     """The registry's ``run`` for ``compliant-residual`` and ``residual`` (see methods.py)."""
     from crdagger.training.methods import TrainResult
 
     o = request.options
     strategy = o.get("strategy") or DEFAULT_STRATEGY.get(request.task, "whole-episode")
-    stores = [ensure_labels(p, strategy, o.get("lookahead_ms", "auto")) for p in request.data]
+    lookahead = o.get("lookahead_ms", "auto")
+    if lookahead == "auto":
+        # One look-ahead for all stores (labels from different Δt cannot be mixed): the one the
+        # first labelled store already uses, else the latency estimated on the first store.
+        lookahead = _existing_lookahead(request.data)
+        if lookahead is None:
+            from crdagger.data.decompose import estimate_store_lookahead_s
+
+            lookahead = 1000.0 * estimate_store_lookahead_s(request.data[0])["lookahead_s"]
+    stores = [ensure_labels(p, strategy, lookahead) for p in request.data]
     sampler = SamplerConfig(kind=o.get("sampler", "post-onset"), weight=float(o.get("sampler_weight", 4.0)), window_s=float(o.get("sampler_window_s", 0.3)))
     cfg = ResidualTrainConfig(method=request.method, head=o.get("head", "mlp"), sampler=sampler, fit=request.fit)
     fit_result = train_residual(stores, request.base, request.out_dir, cfg, request.task, callbacks=callbacks)
