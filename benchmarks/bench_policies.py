@@ -1,6 +1,7 @@
 """Cost of the diffusion base policy, as ratios to its budgets (DESIGN.md §6).
 
-    python benchmarks/bench_policies.py [--threads 2] [--obs-dim 12] [--json]
+    python benchmarks/bench_policies.py [--threads 2] [--obs-dim 12] [--representation relative]
+                                        [--json]
 
 Prints the batch-1 inference time of one re-plan (encode + 16 DDIM denoiser steps -> 32 poses)
 as a ratio to the 1 s budget and to the 50 ms target, the parameter count, and training speed
@@ -16,7 +17,7 @@ import time
 import torch
 
 from crdagger.policies.base import BasePolicy
-from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy, relative_layout
 
 BUDGET_S, TARGET_S = 1.0, 0.050
 
@@ -39,6 +40,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--down-dims", type=int, nargs="+", default=None)
     ap.add_argument("--kernel-size", type=int, default=None)
+    ap.add_argument(
+        "--representation",
+        choices=("relative", "world"),
+        default="relative",
+        help="relative: tool-relative actions/observations, as `crdagger train` builds "
+        "(tool_pose9 + the rest of the obs); world: the legacy absolute representation",
+    )
+    ap.add_argument("--ddim-steps", type=int, default=None)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -48,19 +57,28 @@ def main(argv: list[str] | None = None) -> dict:
         over["down_dims"] = tuple(args.down_dims)
     if args.kernel_size:
         over["kernel_size"] = args.kernel_size
+    if args.ddim_steps:
+        over["num_inference_steps"] = args.ddim_steps
+    if args.representation == "relative":
+        over.update(relative_layout([["tool_pose9", 9], ["rest", args.obs_dim - 9]]))
     cfg = DiffusionConfig(obs_dim=args.obs_dim, **over)
     model = DiffusionPolicy(cfg)
-    model.fit_normalizers(torch.randn(256, cfg.obs_dim), torch.randn(256, cfg.action_dim))
+    # Plausible statistics: unit-norm 6-D rotations so the relative conversion is defined.
+    n = max(256, args.batch)
+    obs = torch.randn(n, cfg.n_obs_steps, cfg.obs_dim)
+    act = torch.randn(n, cfg.horizon, cfg.action_dim)
+    eye6 = torch.tensor([1.0, 0, 0, 0, 1, 0])
+    obs[..., 3:9], act[..., 3:9] = eye6, eye6
+    model.fit_normalizers(
+        *((obs, act) if not cfg.legacy else (obs.flatten(0, 1), act.flatten(0, 1)))
+    )
     policy = BasePolicy(model, seed=0)
-    hist = torch.randn(cfg.n_obs_steps, cfg.obs_dim).numpy()
+    hist = obs[0].numpy()
     infer_s = _best(lambda: policy.act(hist), n=5, repeats=5)
 
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=3e-4)
-    batch = {
-        "obs": torch.randn(args.batch, cfg.n_obs_steps, cfg.obs_dim),
-        "action": torch.randn(args.batch, cfg.horizon, cfg.action_dim),
-    }
+    batch = {"obs": obs[: args.batch], "action": act[: args.batch]}
 
     def step() -> None:
         loss, _ = model.compute_loss(batch)
@@ -74,6 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
         "obs_dim": cfg.obs_dim,
         "down_dims": list(cfg.down_dims),
         "kernel_size": cfg.kernel_size,
+        "representation": args.representation,
         "parameters": model.n_parameters(),
         "encoder_parameters": sum(p.numel() for p in model.encoder.parameters()),
         "denoiser_parameters": sum(p.numel() for p in model.denoiser.parameters()),

@@ -5,10 +5,20 @@ action frames, Da = ``action_dim``)::
 
     obs: (B, To, Do) raw  --encode-->  (B, E)  --denoise x16 (DDIM)-->  action: (B, Ta, Da) raw
 
-Actions are absolute TCP poses ``T_world_tcp`` as pose9 ``[x, y, z, r11..r13, r21..r23]``
-(position [m] in the world/task frame + first two rows of R), ``Ta = 32`` frames
-``action_dt_s = 0.1`` s apart: frame ``j`` is the pose for time ``t_obs + (j + 1) * 0.1`` s, where
-``t_obs`` is the time of the newest observation frame. Position only: no force in or out.
+Actions in and out (``compute_loss``'s labels, ``sample``'s result) are absolute TCP poses
+``T_world_tcp`` as pose9 ``[x, y, z, r11..r13, r21..r23]`` (position [m] in the world/task frame +
+first two rows of R), ``Ta = 32`` frames ``action_dt_s = 0.1`` s apart: frame ``j`` is the pose for
+time ``t_obs + (j + 1) * 0.1`` s, where ``t_obs`` is the time of the newest observation frame.
+Position only: no force in or out.
+
+What the networks see is a configurable *representation* of them (``DiffusionConfig``;
+:func:`relative_layout` gives the one ``crdagger train`` uses): the denoiser predicts each pose
+relative to the current measured TCP pose (position delta in world axes + relative rotation),
+normalised per time index, and the encoder sees every observed position relative to the newest
+tool position (what a wrist camera sees), as UMI / Diffusion Policy's relative trajectories. The
+conversions live in the policy (``transform_obs``, ``to_model_action``, ``from_model_action``), so
+the runtime API is unchanged. The defaults are the legacy absolute world-frame representation,
+which is what checkpoints written before these fields load as.
 
 The policy owns two :class:`~crdagger.policies.normalizer.Normalizer` s (observations and
 actions, min-max to ``[-1, 1]``); the denoiser works in normalised action space and predicts the
@@ -20,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -30,7 +41,15 @@ from torch.nn import functional as F
 from crdagger.policies.nets import ConditionalUnet1D, ObsEncoder
 from crdagger.policies.normalizer import Normalizer
 
-__all__ = ["DDIMSampler", "DiffusionConfig", "DiffusionPolicy", "NoisyBatch", "cosine_betas"]
+__all__ = [
+    "DDIMSampler",
+    "DiffusionConfig",
+    "DiffusionPolicy",
+    "NoisyBatch",
+    "cosine_betas",
+    "relative_layout",
+    "rotation_6d_to_matrix",
+]
 
 
 @dataclass(frozen=True)
@@ -56,6 +75,30 @@ class DiffusionConfig:
         num_train_timesteps: DDPM steps ``K`` at training.
         num_inference_steps: DDIM steps at inference.
         clip_sample: clip the clean-sample estimate to ``[-1, 1]`` while sampling.
+        action_frame: what the denoiser predicts. ``"world"`` (legacy): absolute pose9.
+            ``"tcp"``: each pose relative to the *current measured TCP pose* (the newest
+            observation's ``tool_pose9``): position delta in world axes and relative rotation
+            ``R_tcp^T R_j`` as 6-D (UMI's relative trajectory). :meth:`DiffusionPolicy.sample`
+            always returns absolute pose9: the conversion is inside the policy.
+        action_norm: ``"global"`` (legacy): one min-max per action dimension; ``"per_index"``:
+            one per (time index, dimension), so the small near-term deltas are not squeezed by
+            the range of the far ones.
+        obs_frame: ``"world"`` (legacy): observations as recorded. ``"tool"``: every position
+            slot in ``rel_positions`` of every history frame is re-expressed relative to the
+            newest measured tool position (what a wrist camera sees; the history keeps the
+            tool's own motion). Rotations stay in world axes.
+        tool_pose_index: offset of the ``tool_pose9`` field in an observation frame.
+        rel_positions: ``((offset, gate), ...)`` position 3-vectors made tool-relative with
+            ``obs_frame="tool"``; ``gate >= 0`` is the offset of a 0/1 presence flag that
+            multiplies the result (an absent book stays all zeros), ``-1`` none.
+        rot_half_range_floor: smallest normaliser half range of a 6-D rotation entry (actions
+            and the observation's ``obs_rotations``); 0 (legacy) = none. A rotation that is
+            constant up to sensor noise (1 mrad) then stays near-constant in normalised space
+            instead of becoming a full-scale noise input / target.
+        obs_rotations: offsets of the 6-D rotations in an observation frame.
+        timestep_spacing: DDIM step spacing, ``"trailing"`` (start from pure noise at
+            ``k = K - 1``) or ``"leading"`` (what checkpoints without this key sampled with);
+            see :class:`DDIMSampler`.
     """
 
     obs_dim: int
@@ -73,6 +116,14 @@ class DiffusionConfig:
     num_train_timesteps: int = 100
     num_inference_steps: int = 16
     clip_sample: bool = True
+    action_frame: str = "world"
+    action_norm: str = "global"
+    obs_frame: str = "world"
+    tool_pose_index: int = 0
+    rel_positions: tuple[tuple[int, int], ...] = ()
+    rot_half_range_floor: float = 0.0
+    obs_rotations: tuple[int, ...] = ()
+    timestep_spacing: str = "trailing"
 
     def __post_init__(self) -> None:
         for name in ("obs_dim", "n_obs_steps", "horizon", "action_dim", "embed_dim"):
@@ -89,9 +140,51 @@ class DiffusionConfig:
         # JSON round trips give lists; keep the dataclass hashable and comparable.
         object.__setattr__(self, "encoder_hidden", tuple(self.encoder_hidden))
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
+        object.__setattr__(
+            self, "rel_positions", tuple((int(i), int(g)) for i, g in self.rel_positions)
+        )
+        object.__setattr__(self, "obs_rotations", tuple(int(i) for i in self.obs_rotations))
+        if self.timestep_spacing not in ("leading", "trailing"):
+            raise ValueError(
+                f"timestep_spacing must be leading or trailing, got {self.timestep_spacing!r}"
+            )
+        if not self.rot_half_range_floor >= 0:
+            raise ValueError("rot_half_range_floor must be >= 0")
+        if any(not 0 <= i <= self.obs_dim - 6 for i in self.obs_rotations):
+            raise ValueError(f"obs_rotations {self.obs_rotations} outside obs_dim {self.obs_dim}")
+        if self.action_frame not in ("world", "tcp"):
+            raise ValueError(f"action_frame must be world or tcp, got {self.action_frame!r}")
+        if self.action_norm not in ("global", "per_index"):
+            raise ValueError(f"action_norm must be global or per_index, got {self.action_norm!r}")
+        if self.obs_frame not in ("world", "tool"):
+            raise ValueError(f"obs_frame must be world or tool, got {self.obs_frame!r}")
+        uses_tool = self.action_frame == "tcp" or self.obs_frame == "tool"
+        if uses_tool and not 0 <= self.tool_pose_index <= self.obs_dim - 9:
+            raise ValueError(
+                f"tool_pose_index {self.tool_pose_index} leaves no tool_pose9 in obs_dim "
+                f"{self.obs_dim}"
+            )
+        if self.action_frame == "tcp" and self.action_dim != 9:
+            raise ValueError("action_frame='tcp' needs pose9 actions (action_dim 9)")
+        for i, g in self.rel_positions:
+            if not 0 <= i <= self.obs_dim - 3 or not -1 <= g < self.obs_dim:
+                raise ValueError(f"rel_positions entry {(i, g)} is outside obs_dim {self.obs_dim}")
+
+    @property
+    def legacy(self) -> bool:
+        """Absolute world-frame actions and observations (format-1 checkpoints)."""
+        return (
+            self.action_frame == "world"
+            and self.action_norm == "global"
+            and self.obs_frame == "world"
+            and self.rot_half_range_floor == 0
+        )
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["rel_positions"] = [list(x) for x in self.rel_positions]
+        d["obs_rotations"] = list(self.obs_rotations)
+        return d
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> DiffusionConfig:
@@ -99,7 +192,51 @@ class DiffusionConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown DiffusionConfig fields {sorted(unknown)}")
+        # Checkpoints written before the relative representation lack these keys: the
+        # dataclass defaults are that legacy (absolute, world-frame) representation. They
+        # sampled with leading DDIM spacing, so they keep it (same actions as before).
+        d = {"timestep_spacing": "leading", **d}
         return cls(**d)
+
+
+def relative_layout(fields: Sequence[Sequence[Any]] | None) -> dict[str, Any]:
+    """The relative-representation config for an observation layout (``obs_spec["fields"]``,
+    ``[[name, width], ...]``): tool-relative actions (per-index normalised) and observations
+    whose position slots (``*_pose9`` first 3, ``*_pos``) are relative to the tool, gated by a
+    ``<prefix>_present`` flag where the task has one. ``{}`` (the legacy world frame) when the
+    layout has no ``tool_pose9`` field."""
+    offsets: dict[str, tuple[int, int]] = {}
+    o = 0
+    for name, width in fields or ():
+        offsets[str(name)] = (o, int(width))
+        o += int(width)
+    if offsets.get("tool_pose9", (0, 0))[1] != 9:
+        return {}
+    rel, rots = [], []
+    for name, (off, width) in offsets.items():
+        if (name.endswith("pose9") and width == 9) or (name.endswith("_pos") and width == 3):
+            gate = offsets.get(name.split("_")[0] + "_present")
+            rel.append([off, gate[0] if gate is not None and gate[1] == 1 else -1])
+        if name.endswith("pose9") and width == 9:
+            rots.append(off + 3)
+    return {
+        "action_frame": "tcp",
+        "action_norm": "per_index",
+        "obs_frame": "tool",
+        "tool_pose_index": offsets["tool_pose9"][0],
+        "rel_positions": rel,
+        "rot_half_range_floor": 0.05,
+        "obs_rotations": rots,
+    }
+
+
+def rotation_6d_to_matrix(r6: torch.Tensor) -> torch.Tensor:
+    """``(..., 6)`` first two rows -> ``(..., 3, 3)`` (Gram-Schmidt; as
+    :func:`crdagger.geometry.rotation_6d_to_matrix`)."""
+    a, b = r6[..., :3], r6[..., 3:]
+    x = F.normalize(a, dim=-1, eps=1e-9)
+    y = F.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1, eps=1e-9)
+    return torch.stack([x, y, torch.linalg.cross(x, y, dim=-1)], dim=-2)
 
 
 def cosine_betas(n: int, max_beta: float = 0.999) -> torch.Tensor:
@@ -124,19 +261,44 @@ class NoisyBatch(NamedTuple):
 
 
 class DDIMSampler:
-    """Deterministic DDIM (eta = 0) over ``num_inference_steps`` evenly spaced ("leading")
-    steps of a ``K``-step DDPM schedule, clean-sample estimate clipped to ``[-1, 1]``."""
+    """Deterministic DDIM (eta = 0) over ``num_inference_steps`` of a ``K``-step DDPM schedule,
+    clean-sample estimate clipped to ``[-1, 1]``.
 
-    def __init__(self, alphas_cumprod: torch.Tensor, num_inference_steps: int, clip: bool):
-        K = len(alphas_cumprod)
-        ratio = K // num_inference_steps
-        self.timesteps = [i * ratio for i in reversed(range(num_inference_steps))]
-        self.ratio, self.clip = ratio, clip
+    ``spacing="trailing"`` (Lin et al. 2024, "Common diffusion noise schedules and sample steps
+    are flawed"): steps ``round(K - i K / n) - 1``, so sampling starts at ``k = K - 1`` where
+    ``x_k`` really is pure noise. ``"leading"`` (the legacy default, diffusers' ``leading`` with
+    no offset): ``k = i (K // n)``, which with 16 of 100 steps starts at ``k = 90`` — there
+    ``x_k`` still holds ``sqrt(a_90) ~ 0.16`` of the signal, and measured here (gear-insert,
+    near the axis) the 16-step plans spread ~6 mm across seeds against ~1.7 mm for 100 steps.
+    """
+
+    def __init__(
+        self,
+        alphas_cumprod: torch.Tensor,
+        num_inference_steps: int,
+        clip: bool,
+        spacing: str = "leading",
+    ):
+        K, n = len(alphas_cumprod), num_inference_steps
+        if spacing == "leading":
+            ratio = K // n
+            self.timesteps = [i * ratio for i in reversed(range(n))]
+        elif spacing == "trailing":
+            ts = [int(round(K - i * K / n)) - 1 for i in range(n)]
+            self.timesteps = sorted(set(ts), reverse=True)
+        else:
+            raise ValueError(f"spacing must be leading or trailing, got {spacing!r}")
+        self._prev = {
+            k: (self.timesteps[j + 1] if j + 1 < len(self.timesteps) else -1)
+            for j, k in enumerate(self.timesteps)
+        }
+        self.clip = clip
         self.ac = alphas_cumprod.double()
 
     def step(self, eps: torch.Tensor, k: int, x: torch.Tensor) -> torch.Tensor:
         a_t = float(self.ac[k])
-        a_prev = float(self.ac[k - self.ratio]) if k - self.ratio >= 0 else 1.0
+        k_prev = self._prev[k]
+        a_prev = float(self.ac[k_prev]) if k_prev >= 0 else 1.0
         x0 = (x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)
         if self.clip:
             x0 = x0.clamp(-1.0, 1.0)
@@ -154,7 +316,8 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.config = c = config
         self.obs_normalizer = Normalizer(c.obs_dim)
-        self.action_normalizer = Normalizer(c.action_dim)
+        n_act = c.horizon * c.action_dim if c.action_norm == "per_index" else c.action_dim
+        self.action_normalizer = Normalizer(n_act)
         self.encoder = ObsEncoder(c.obs_dim, c.n_obs_steps, c.embed_dim, c.encoder_hidden)
         self.denoiser = ConditionalUnet1D(
             c.action_dim,
@@ -170,9 +333,83 @@ class DiffusionPolicy(nn.Module):
 
     # -- set-up --------------------------------------------------------------------------------
     def fit_normalizers(self, obs: torch.Tensor, action: torch.Tensor) -> None:
-        """Statistics from training data: ``obs (..., Do)``, ``action (..., Da)``."""
-        self.obs_normalizer.fit(obs)
-        self.action_normalizer.fit(action)
+        """Statistics from training data.
+
+        Legacy config: raw frames ``obs (..., Do)``, ``action (..., Da)``. Relative
+        representations: whole samples ``obs (N, To, Do)``, ``action (N, Ta, Da)`` (raw,
+        absolute), so the statistics are of what the networks see."""
+        c = self.config
+        if c.legacy:
+            self.obs_normalizer.fit(obs)
+            self.action_normalizer.fit(action)
+            return
+        if obs.ndim != 3 or action.ndim != 3:
+            raise ValueError(
+                "a relative representation fits its normalisers on samples: obs (N, To, Do) "
+                f"and action (N, Ta, Da), got {tuple(obs.shape)} and {tuple(action.shape)}"
+            )
+        self._check_obs(obs)
+        f = c.rot_half_range_floor
+        obs_floor = torch.zeros(c.obs_dim)
+        for i in c.obs_rotations:
+            obs_floor[i : i + 6] = f
+        self.obs_normalizer.fit(self.transform_obs(obs), obs_floor)
+        act_floor = torch.zeros(c.horizon, c.action_dim)
+        if c.action_dim == 9:
+            act_floor[:, 3:9] = f
+        y = self.to_model_action(obs, action)
+        if c.action_norm == "per_index":
+            self.action_normalizer.fit(y.flatten(1), act_floor.flatten())
+        else:
+            self.action_normalizer.fit(y, act_floor[0])
+
+    # -- representation (raw <-> what the networks see) ---------------------------------------
+    def _tool(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Newest measured tool position ``(B, 3)`` and rotation ``(B, 3, 3)``."""
+        i = self.config.tool_pose_index
+        last = obs[:, -1]
+        return last[:, i : i + 3], rotation_6d_to_matrix(last[:, i + 3 : i + 9])
+
+    def transform_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw ``(B, To, Do)`` -> the encoder's input frame (``obs_frame``), unnormalised."""
+        c = self.config
+        if c.obs_frame == "world":
+            return obs
+        i0 = c.tool_pose_index
+        p = obs[:, -1:, i0 : i0 + 3]
+        x = obs.clone()
+        for i, g in c.rel_positions:
+            d = obs[:, :, i : i + 3] - p
+            x[:, :, i : i + 3] = d if g < 0 else d * obs[:, :, g : g + 1]
+        return x
+
+    def to_model_action(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Raw absolute pose9 ``(B, Ta, 9)`` -> the denoiser's frame (``action_frame``)."""
+        if self.config.action_frame == "world":
+            return action
+        p, R = self._tool(obs)
+        Rj = rotation_6d_to_matrix(action[..., 3:9])
+        rel = R.transpose(-1, -2)[:, None] @ Rj
+        return torch.cat([action[..., :3] - p[:, None], rel[..., :2, :].flatten(-2)], dim=-1)
+
+    def from_model_action(self, obs: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`to_model_action`: -> absolute pose9 (rotation re-orthonormalised
+        in the relative frame)."""
+        if self.config.action_frame == "world":
+            return y
+        p, R = self._tool(obs)
+        Rj = R[:, None] @ rotation_6d_to_matrix(y[..., 3:9])
+        return torch.cat([y[..., :3] + p[:, None], Rj[..., :2, :].flatten(-2)], dim=-1)
+
+    def _normalize_action(self, y: torch.Tensor) -> torch.Tensor:
+        if self.config.action_norm == "per_index":
+            return self.action_normalizer.normalize(y.flatten(1)).view_as(y)
+        return self.action_normalizer.normalize(y)
+
+    def _unnormalize_action(self, y: torch.Tensor) -> torch.Tensor:
+        if self.config.action_norm == "per_index":
+            return self.action_normalizer.unnormalize(y.flatten(1)).view_as(y)
+        return self.action_normalizer.unnormalize(y)
 
     def n_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
@@ -193,7 +430,7 @@ class DiffusionPolicy(nn.Module):
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """Observation embedding: raw ``obs (B, To, Do)`` -> ``(B, E)``."""
         self._check_obs(obs)
-        return self.encoder(self.obs_normalizer.normalize(obs))
+        return self.encoder(self.obs_normalizer.normalize(self.transform_obs(obs)))
 
     def predict_noise(self, x_k: torch.Tensor, k: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         """``eps(x_k (B, Ta, Da) normalised, k (B,), emb (B, E)) -> (B, Ta, Da)``."""
@@ -210,12 +447,13 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(
                 f"action must be (B, {c.horizon}, {c.action_dim}), got {tuple(action.shape)}"
             )
-        x0 = self.action_normalizer.normalize(action)
+        x0 = self._normalize_action(self.to_model_action(obs, action))
         noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
         k = torch.randint(0, c.num_train_timesteps, (x0.shape[0],), generator=generator)
         a = self.alphas_cumprod[k][:, None, None]
         x_k = a.sqrt() * x0 + (1 - a).sqrt() * noise
-        return NoisyBatch(self.obs_normalizer.normalize(obs), x0, noise, k, x_k)
+        obs_n = self.obs_normalizer.normalize(self.transform_obs(obs))
+        return NoisyBatch(obs_n, x0, noise, k, x_k)
 
     def compute_loss(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
@@ -236,7 +474,8 @@ class DiffusionPolicy(nn.Module):
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
     ) -> torch.Tensor:
-        """DDIM: raw ``obs (B, To, Do)`` -> raw actions ``(B, Ta, Da)``.
+        """DDIM: raw ``obs (B, To, Do)`` -> raw actions ``(B, Ta, Da)`` (absolute pose9 whatever
+        the ``action_frame``).
 
         Deterministic given the initial ``noise (B, Ta, Da)`` (drawn from ``generator`` if not
         given), so a saved and reloaded policy reproduces its actions exactly.
@@ -248,10 +487,13 @@ class DiffusionPolicy(nn.Module):
         if tuple(x.shape) != shape:
             raise ValueError(f"noise must be {shape}, got {tuple(x.shape)}")
         sampler = DDIMSampler(
-            self.alphas_cumprod, num_inference_steps or c.num_inference_steps, c.clip_sample
+            self.alphas_cumprod,
+            num_inference_steps or c.num_inference_steps,
+            c.clip_sample,
+            c.timestep_spacing,
         )
         kk = torch.empty(obs.shape[0], dtype=torch.long)
         for k in sampler.timesteps:
             eps = self.predict_noise(x, kk.fill_(k), emb)
             x = sampler.step(eps, k, x)
-        return self.action_normalizer.unnormalize(x)
+        return self.from_model_action(obs, self._unnormalize_action(x))

@@ -38,8 +38,12 @@ class Normalizer(nn.Module):
         self.register_buffer("fitted", torch.zeros((), dtype=torch.uint8))
 
     @torch.no_grad()
-    def fit(self, x: torch.Tensor) -> Normalizer:
-        """Set statistics from data ``x: (..., D)`` (any leading shape). Returns self."""
+    def fit(self, x: torch.Tensor, min_half_range: torch.Tensor | None = None) -> Normalizer:
+        """Set statistics from data ``x: (..., D)`` (any leading shape). Returns self.
+
+        ``min_half_range (D,)`` (raw units, 0 = none) floors the scale of a feature whose spread
+        is only sensor noise (e.g. a tool rotation that never changes but reads 1 mrad noise),
+        so it is not blown up to a full-scale input or target."""
         x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, self.dim)
         if x.shape[0] == 0:
             raise ValueError("cannot fit a normaliser on zero samples")
@@ -47,6 +51,8 @@ class Normalizer(nn.Module):
             raise ValueError("cannot fit a normaliser on data with NaN or inf")
         lo, hi = x.min(dim=0).values, x.max(dim=0).values
         half = (hi - lo) / 2
+        if min_half_range is not None:
+            half = torch.maximum(half, torch.as_tensor(min_half_range, dtype=half.dtype))
         const = (hi - lo) < self.range_eps
         self.center.copy_((hi + lo) / 2)
         self.half_range.copy_(torch.where(const, torch.ones_like(half), half))

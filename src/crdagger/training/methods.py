@@ -317,7 +317,7 @@ def _diffusion_run(
     import torch
 
     from crdagger.policies.checkpoint import load_policy, read_checkpoint, save_policy
-    from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+    from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy, relative_layout
     from crdagger.training.datasets import (
         BaseDataset,
         SampleConfig,
@@ -356,7 +356,10 @@ def _diffusion_run(
         if request.model:
             raise ValueError("model overrides cannot be combined with a base checkpoint")
     else:
-        mcfg = DiffusionConfig(obs_dim=width, **request.model)
+        # The relative representation (tool-relative actions and observations) unless the
+        # request overrides it; the layout comes from the recorded observation fields.
+        fields = obs_spec_of(stores[0], 1)["fields"]
+        mcfg = DiffusionConfig(obs_dim=width, **{**relative_layout(fields), **request.model})
     scfg = SampleConfig(mcfg.n_obs_steps, mcfg.horizon, mcfg.action_dt_s)
     train_ds = BaseDataset(train_items, scfg)
     val_ds = BaseDataset(val_items, scfg) if val_items else None
@@ -370,7 +373,11 @@ def _diffusion_run(
             p.requires_grad_(False)
     else:
         model = DiffusionPolicy(mcfg)
-        model.fit_normalizers(train_ds.all_obs(), train_ds.all_actions())
+        if mcfg.legacy:
+            model.fit_normalizers(train_ds.all_obs(), train_ds.all_actions())
+        else:  # statistics of the representation: over whole samples
+            every = train_ds.batch(np.arange(len(train_ds)))
+            model.fit_normalizers(every["obs"], every["action"])
 
     loss_fn = None
     if kl:
@@ -393,6 +400,7 @@ def _diffusion_run(
         "frame": "world",
         "meaning": "absolute T_world_tcp as pose9 (position + first two rows of R); frame j is "
         "for t_obs + (j + 1) * dt_s",
+        "model_frame": mcfg.action_frame,
     }
     lineage = None
     if base_info is not None:
