@@ -28,6 +28,9 @@ class PipelineConfig:
     task: str
     demos: int = 150
     base_epochs: int = 100
+    base_lr: float = 1e-3
+    """At the fit loop's default 3e-4 the base's validation loss was still falling steeply when
+    the schedule ended; 1e-3 is what landed it in the paper's regime (docs/training.md)."""
     corrections: int = 50
     whole_episode: int | None = None
     """Whole-episode corrections among them (default: 15 for tasks that decompose with the
@@ -205,7 +208,7 @@ def run_pipeline(
                     task=task.name,
                     data=(d,),
                     out_dir=o,
-                    fit=FitConfig(epochs=cfg.base_epochs, seed=cfg.seed),
+                    fit=FitConfig(epochs=cfg.base_epochs, lr=cfg.base_lr, seed=cfg.seed),
                 )
             )
             run.log_output("model", str(o))
