@@ -256,32 +256,23 @@ def split_episodes(
 
 
 def store_identity(store: EpisodeSource, episodes: Iterable[int] | None = None) -> dict[str, Any]:
-    """The data's identity for lineage: path, task and a sha256 over the root attributes and
-    each used episode's metadata document (``zarr.json``: meta + row counts) — it changes when
-    an episode is added, removed or rewritten, and reads no array data."""
+    """The data's identity for lineage: path, task and the store's digest
+    (:meth:`crdagger.data.store.EpisodeStore.digest`: metadata only, no array data). In-memory
+    sources without a digest hash the metadata they expose."""
     path = Path(store.path)
     ids = list(store.episode_ids if episodes is None else episodes)
-    h = hashlib.sha256()
-    root = path / "zarr.json"
-    if root.is_file():
-        attrs = json.loads(root.read_text()).get("attributes", {})
-        h.update(
-            json.dumps(
-                {k: attrs.get(k) for k in ("task", "created_utc", "obs_width")}, sort_keys=True
-            ).encode()
-        )
-    for i in ids:
-        h.update(str(i).encode())
-        ep_dir = getattr(store, "episode_dir", None)
-        f = ep_dir(i) / "zarr.json" if ep_dir is not None else None
-        if f is not None and f.is_file():
-            h.update(f.read_bytes())
-        else:  # not a zarr store (in-memory source): hash the metadata we can see
+    if hasattr(store, "digest"):
+        digest = store.digest(ids)
+    else:
+        h = hashlib.sha256()
+        for i in ids:
+            h.update(str(i).encode())
             h.update(json.dumps(_meta_json(store.meta(i)), sort_keys=True, default=str).encode())
+        digest = "sha256:" + h.hexdigest()
     return {
         "path": str(path.resolve()) if path.exists() else str(path),
         "task": store.task,
-        "digest": "sha256:" + h.hexdigest(),
+        "digest": digest,
         "n_episodes": len(ids),
         "episodes": ids,
     }
