@@ -163,19 +163,21 @@ def _log(report: Report, task: str, out_dir: Path, no_track: bool, params: dict)
         return None
 
 
+DeltaStores = Annotated[
+    list[Path] | None,
+    typer.Option(help="Store(s) of on-policy delta corrections (default: latest holding them)."),
+]
+TakeoverStores = Annotated[
+    list[Path] | None,
+    typer.Option(help="Store(s) of take-over corrections (default: latest holding them)."),
+]
+
+
 @app.command("velocity-smoothness")
 def velocity_smoothness_cmd(
     task: Task = None,
-    delta: Annotated[
-        list[Path] | None,
-        typer.Option(
-            help="Store(s) of on-policy delta corrections (default: latest holding them)."
-        ),
-    ] = None,
-    takeover: Annotated[
-        list[Path] | None,
-        typer.Option(help="Store(s) of take-over corrections (default: latest holding them)."),
-    ] = None,
+    delta: DeltaStores = None,
+    takeover: TakeoverStores = None,
     window_s: Annotated[
         float, typer.Option(help="Half-width of the window around events (seconds).")
     ] = 1.5,
@@ -208,16 +210,8 @@ def distribution_shift_cmd(
     demos: Annotated[
         list[Path] | None, typer.Option(help="Store(s) of base demos (default: latest demos).")
     ] = None,
-    delta: Annotated[
-        list[Path] | None,
-        typer.Option(
-            help="Store(s) of on-policy delta corrections (default: latest holding them)."
-        ),
-    ] = None,
-    takeover: Annotated[
-        list[Path] | None,
-        typer.Option(help="Store(s) of take-over corrections (default: latest holding them)."),
-    ] = None,
+    delta: DeltaStores = None,
+    takeover: TakeoverStores = None,
     points: Annotated[int, typer.Option(min=2, help="Samples of normalised time.")] = 101,
     out: Out = None,
     json: Json = False,
