@@ -1,9 +1,7 @@
-"""Ablations end to end in a tiny configuration (real collection, training, evaluation, MLflow).
-
-Run here: sampling (2 worker processes, tracked: nothing lost; then --resume), policy-head
-(a failing child, then --resume reruns only it), update-method and batch-size. The other studies
-are covered by their planning and spec tests (test_ablate_plan.py): they only recombine these
-job kinds (collect, labels, dagger, train-eval, eval).
+"""Every ablation end to end in a tiny configuration (real collection, training, evaluation,
+MLflow): sampling (2 worker processes, tracked: nothing lost; then --resume), policy-head (a
+failing child, then --resume reruns only it), update-method, batch-size, decomposition,
+correction-method, multi-batch, tracking and main-comparison.
 """
 
 from __future__ import annotations
@@ -146,3 +144,65 @@ def test_ray_executor_runs_jobs_and_returns_errors(home):
         ex.close()
     assert got[ok] == (True, str(home))  # workers see the driver's workspace
     assert got[bad][0] is False and "not a number" in str(got[bad][1])
+
+
+def _arms(res) -> list[str]:
+    return list(res.summary["arm"])
+
+
+def test_decomposition_trains_on_one_store_labelled_both_ways(home):
+    res = run_ablation(tiny("decomposition"), get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    assert _arms(res) == ["base", "zero-label", "whole-episode"]
+    import json
+
+    outputs = json.loads((res.directory / "state.json").read_text())["outputs"]
+    # one store labelled twice: zero-label trains on every frame (uncorrected ones with a zero
+    # label), whole-episode only on the corrected segments and the one whole-episode episode
+    zl, we = outputs["labels-zero-label"], outputs["labels-whole-episode"]
+    assert (zl["strategy"], we["strategy"]) == ("zero-label", "whole-episode")
+    assert zl["lookahead_ms"] == we["lookahead_ms"]
+    assert zl["train_frames"] > we["train_frames"] > 0
+
+
+def test_correction_method_collects_each_method_then_trains(home):
+    res = run_ablation(tiny("correction-method", episodes=2), get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    assert _arms(res) == ["base", "delta", "takeover", "offline"]
+    import json
+
+    from crdagger.data.store import EpisodeStore
+
+    outputs = json.loads((res.directory / "state.json").read_text())["outputs"]
+    for c in ("delta", "takeover", "offline"):
+        store = EpisodeStore.open(outputs[f"collect-{c}-s0"]["store"])
+        modes = {store.meta(i).correction_mode for i in store.episode_ids}
+        assert len(store.episode_ids) == 2 and modes <= {c, "whole-episode"}, (c, modes)
+
+
+def test_multi_batch_evaluates_every_round(home):
+    res = run_ablation(
+        tiny("multi-batch", episodes=2, rounds=2, whole_episode=0), get_tracker(no_track=True)
+    )
+    assert not res.failed, res.failed
+    assert _arms(res) == ["base", "1-batch", "2-batches"]
+    import json
+
+    outputs = json.loads((res.directory / "state.json").read_text())["outputs"]
+    models = outputs["dagger-s0"]["models"]
+    assert len(models) == 2 and models[0] != models[1]
+
+
+def test_tracking_collects_under_each_law_with_matched_bases(home):
+    res = run_ablation(tiny("tracking", episodes=1), get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    assert _arms(res) == ["base-eq1", "base-eq2", "eq1", "eq1-lookahead", "eq2", "eq2-lookahead"]
+    assert set(res.summary["matched_base"].dropna()) == {"base-eq1", "base-eq2"}
+
+
+def test_main_comparison_every_collection_and_update_method(home):
+    res = run_ablation(tiny("main-comparison", episodes=1), get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    arms = _arms(res)
+    assert arms[0] == "base" and len(arms) == 1 + 3 * 5
+    assert {"delta/compliant-residual", "takeover/finetune", "offline/retrain"} <= set(arms)

@@ -20,10 +20,16 @@ Geometry and why (DESIGN.md §8, measured on prototypes of this task):
 
 Why the paper's two failure modes are reachable (and why force fixes them):
 
-- "Inserting too high": the fork height comes from the book's edge estimate, biased per episode
-  by N(0, 4 mm) in z (a wrist camera's depth error at ~20 cm). Measured here: 3 mm too high
-  still inserts, 5 mm fails (the prototype's threshold was ~3.9 mm): it then hits the book's side (a large force along the fork), which a force-aware policy
-  reads as "back off, lower, retry".
+- "Inserting too high": the fork height comes from the book's edge estimate, biased per episode by
+  N(0, 6 mm) in z. Measured here: 3 mm too high still inserts, 5 mm fails (the prototype's
+  threshold was ~3.9 mm): it then hits the book's side (a large force along the fork), which a
+  force-aware policy reads as "back off, lower, retry". Calibration (session 2): the paper's base
+  sees RGB only and lists "inserting too high" as its first common failure. With σ = 4 mm the
+  position-only stand-in (``--policy degraded-expert``, 20 fixed test cases, seed 0) failed 6/20,
+  only 1 of them a missed insertion, 70% success — above the paper's regime (base 40%) and
+  missing one of its two failure modes; with σ = 6 mm it fails 9/20, 5 missed insertions and
+  4 thin books falling back, 55%. The value was chosen on that stand-in alone, before any
+  residual or baseline ran on it.
 - "Retracting too early": nothing in the observation gives a book's *thickness* (a pose estimate
   has none); a position-only policy reproduces the push endpoint of its seen-book demos
   (``NOMINAL_THICKNESS`` per book). A thin book is then pushed ~(30 - t) mm short, stays leaning on
@@ -34,7 +40,7 @@ Why the paper's two failure modes are reachable (and why force fixes them):
 Observation (``obs_fields``, 29 floats): ``tool_pose9`` (9; measured TCP pose, 0.1 mm / 1 mrad
 noise) and, per book slot (bottom book first; a missing second book is all zeros),
 ``bookK_edge_pose9`` (9; the frame at the centre of the book's near bottom edge, axes of the
-book: x toward its far end, z its top normal; per-episode bias N(0, 3 mm) in x, y, N(0, 4 mm) in z and 1°
+book: x toward its far end, z its top normal; per-episode bias N(0, 3 mm) in x, y, N(0, 6 mm) in z and 1°
 in orientation, per-frame noise 1 mm / 0.5°) and ``bookK_present`` (1).
 """
 
@@ -134,7 +140,7 @@ class BookNoise:
     """Perception model (std devs) [m, rad]."""
 
     bias_xy_m: float = 0.003
-    bias_z_m: float = 0.004
+    bias_z_m: float = 0.006
     bias_rot_rad: float = math.radians(1.0)
     frame_m: float = 0.001
     frame_rot_rad: float = math.radians(0.5)
@@ -199,7 +205,7 @@ class BookFlipTask(Task):
     stages: ClassVar[tuple[str, ...]] = ("inserted_under", "rotated_up", "standing")
     why_position_only_fails: ClassVar[str] = (
         "Two failure modes (paper §5.2). Missed insertion: the fork height comes from a book-edge estimate "
-        "biased by ~4 mm; above ~4 mm the tip misses the 2 mm bevel and hits the book's side. The hit is a "
+        "biased by ~6 mm (σ); above ~4 mm too high the tip misses the 2 mm bevel and hits the book's side. The hit is a "
         "large force along the fork that a force-aware policy reads (back off, lower, retry). Incomplete "
         "flipping: a pose estimate carries no thickness, so a position-only policy pushes to the endpoint "
         "its seen-book (30 mm) demos showed; a thin unseen book (8-12 mm) is left leaning below its "
