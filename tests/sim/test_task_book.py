@@ -6,7 +6,7 @@ import pytest
 
 from crdagger.runtime import run_episode
 from crdagger.sim.tasks import _script
-from crdagger.sim.tasks.book_flip import BOOKS, X_WALL, Z_SHELF, BookFlipTask
+from crdagger.sim.tasks.book_flip import BOOKS, X_WALL, Z_SHELF, BookFlipTask, BookNoise
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +104,12 @@ def test_expert_flips_a_thin_unseen_book_with_sane_physics(task):
     assert m["fault"] is None
 
 
-def test_position_only_retracts_too_early_on_a_thin_book(task):
+def test_position_only_retracts_too_early_on_a_thin_book():
     """The paper's second failure mode: rotated up but falls back when the fork retracts."""
+    # No height bias, so the insertion succeeds and the thinness alone is what fails.
+    task = BookFlipTask(noise=BookNoise(bias_z_m=0.0))
     case = _case(task, ("D",))
     physics = task.make_physics(case)
-    # This test case's height bias is small enough to insert; the thinness is what fails.
     rec = run_episode(
         task,
         case,
