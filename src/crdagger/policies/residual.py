@@ -8,6 +8,12 @@ Inputs at 50 Hz (shapes for a batch of B):
 - ``wrench``: ``(B, W, 6)`` [N, N·m] the contact wrench (wrist minus handle) in the TCP frame,
   W = 32 samples taken every 4 robot steps (~250 ms) — absent for the no-force ablation.
 
+What the no-force ablation (``--method residual``) still sees: under admittance the measured pose
+lags the command in proportion to the contact wrench (x ≈ F / K), so ``poses`` relative to the
+base command carry a filtered, low-bandwidth trace of the force (a tilt is a torque, a stall a
+push). The paper's Residual had the same on its robot; removing it would remove the pose input
+the method needs. Results should be read as "no force sensor", not "no contact information".
+
 Output: ``(B, H, 15)`` — H = 5 frames 20 ms apart of a 9-D delta pose (relative to the base
 command at the same time) and a 6-D target wrench; ``(B, H, 9)`` without force.
 
