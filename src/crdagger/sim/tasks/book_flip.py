@@ -29,7 +29,11 @@ Why the paper's two failure modes are reachable (and why force fixes them):
   only 1 of them a missed insertion, 70% success — above the paper's regime (base 40%) and
   missing one of its two failure modes; with σ = 6 mm it fails 9/20, 5 missed insertions and
   4 thin books falling back, 55%. The value was chosen on that stand-in alone, before any
-  residual or baseline ran on it.
+  residual or baseline ran on it. A diffusion base trained on 150 expert demos does better on
+  insertion than the stand-in (65%: 3 missed insertions, 4 thin books falling back): the shelf
+  height is the same in every case, so a learned policy can lean on it instead of the biased
+  edge estimate. The shelf was deliberately not randomised to push the base down: the paper's
+  shelf is fixed too.
 - "Retracting too early": nothing in the observation gives a book's *thickness* (a pose estimate
   has none); a position-only policy reproduces the push endpoint of its seen-book demos
   (``NOMINAL_THICKNESS`` per book). A thin book is then pushed ~(30 - t) mm short, stays leaning on
