@@ -19,7 +19,8 @@ if TYPE_CHECKING:
     from crdagger.reports.common import Report
 
 app = typer.Typer(
-    help="Reports: velocity smoothness, distribution shift, stage-wise success, tracking error.",
+    help="Reports: velocity smoothness, distribution shift, stage-wise success, tracking error, "
+    "paired ablation comparisons.",
     no_args_is_help=True,
 )
 
@@ -37,6 +38,7 @@ _HEADLINE = {
     "distribution-shift": "distance",
     "stagewise": "stagewise",
     "tracking-error": "episodes",
+    "ablation": "headline",
 }
 
 
@@ -313,4 +315,48 @@ def tracking_error_cmd(
         json,
         no_track,
         {"store": s, "pre_window_s": pre_window_s, "lookahead_ms": rep.summary["lookahead_ms"]},
+    )
+
+
+@app.command("ablation")
+def ablation_cmd(
+    study: Annotated[str, typer.Argument(help="The ablation (as given to `crdagger ablate`).")],
+    task: Task = None,
+    against: Annotated[
+        str | None,
+        typer.Option(help="Compare every arm with this one (default: each arm's matched base)."),
+    ] = None,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """Paired comparison of the latest run of an ablation: each arm vs its matched base (or
+    --against ARM) on the same rollouts — difference, bootstrap 95% CI, wins/losses, McNemar p."""
+    from crdagger.reports.ablation import paired_comparison
+    from crdagger.studies.ablate import arm_evals, latest_state, report_dir
+    from crdagger.studies.specs import STUDIES
+
+    if study not in STUDIES:
+        fail(f"unknown ablation {study!r}; valid: {', '.join(STUDIES)}")
+    t = _task(task)
+    state = latest_state(study, t)
+    if state is None:
+        fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
+    arms = arm_evals(state)
+    if not arms:
+        fail(f"the {study} ablation in {state.directory} has no evaluated arm yet: run "
+             f"`crdagger ablate {study} --task {t} --resume`")
+    rep = _build(
+        paired_comparison,
+        arms,
+        against,
+        title=f"ablation {study} on {t}: paired on the same rollouts",
+    )
+    _finish(
+        rep,
+        t,
+        out if out is not None else report_dir(study, t) / "paired",
+        json,
+        no_track,
+        {"study": study, "against": against or "matched base", "state": str(state.directory)},
     )

@@ -70,7 +70,21 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     assert (res.summary["n"] == 1).all() and set(res.summary["matched_base"].dropna()) == {"base"}
     for f in ("stagewise.png", "summary.csv", "per-seed.csv", "stagewise.csv"):
         assert (res.report_dir / f).stat().st_size > 0
-    assert res.report_dir == home / "reports" / "ablate-sampling"
+    assert res.report_dir == home / "reports" / "ablate-sampling" / "gear-insert"
+
+    # the paired report reads the finished study's evaluation stores
+    import json
+
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+
+    out = CliRunner().invoke(app, ["report", "ablation", "sampling", "--json", "--no-track"])
+    assert out.exit_code == 0, out.output
+    paired = json.loads(out.output)
+    assert set(paired["arms"]) == {"uniform", "around-onset", "post-onset"}
+    assert all(a["reference"] == "base" and a["pairs"] == 1 for a in paired["arms"].values())
+    assert (res.report_dir / "paired" / "paired.png").stat().st_size > 0
 
     again = run_ablation(tiny("sampling", workers=2), get_tracker(), resume=True)
     assert again.ran == [] and set(again.reused) == expected

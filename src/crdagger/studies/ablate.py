@@ -16,7 +16,9 @@ starts as soon as its inputs exist; finished jobs are recorded in
 ``data/ablations/<study>-<task>-<stamp>/state.json`` (outputs: stores, checkpoints, results) and
 ``--resume`` reruns only the jobs that did not finish (FINISHED child run *and* recorded
 outputs). At the end a summary table, the per-seed table and a stage-wise success plot with
-Wilson intervals go to ``reports/ablate-<study>/`` and into the parent run's artifacts.
+Wilson intervals go to ``reports/ablate-<study>/<task>/`` and into the parent run's artifacts;
+``crdagger report ablation <study>`` adds the paired comparison (each arm vs its matched base on
+the same rollouts, :mod:`crdagger.reports.ablation`).
 
 The studies (variants; what is shared; what differs):
 
@@ -729,6 +731,7 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
     run.log_output("dataset", store)
     return {
         "arm": p["arm"],
+        "seed": job.seed,
         "matched": p.get("matched"),
         "eval_store": str(store),
         "stages": {r["stage"]: [int(r["success"]), int(r["n"])] for r in tab.to_dict("records")},
@@ -911,6 +914,37 @@ def run_job(payload: dict[str, Any]) -> dict[str, Any]:
 
 class AblationState(StudyState):
     """``state.json`` of one study (see :class:`~crdagger.studies.state.StudyState`)."""
+
+
+def report_dir(study: str, task: str) -> Path:
+    """Where an ablation's summary, per-seed table and plots go: one directory per study and
+    task, so the same study on another task does not overwrite it."""
+    return workspace.reports_dir() / f"ablate-{study}" / task
+
+
+def arm_evals(state: AblationState) -> list:
+    """The evaluated arms of a study's state, for :func:`crdagger.reports.ablation.paired_comparison`."""
+    from crdagger.reports.ablation import ArmEval
+
+    out = []
+    for name, o in state.outputs.items():
+        if "eval_store" not in o:
+            continue
+        seed = o.get("seed")
+        if seed is None:  # states written before the seed was recorded: the job name's suffix
+            m = re.search(r"-s(\d+)$", name)
+            seed = int(m.group(1)) if m else 0
+        out.append(ArmEval(o["arm"], int(seed), o["eval_store"], o.get("matched")))
+    order = study_variants(state.config["study"], state.config.get("rounds", 3))
+    return sorted(
+        out,
+        key=lambda a: (
+            not a.arm.startswith("base"),
+            order.index(a.arm) if a.arm in order else len(order),
+            a.arm,
+            a.seed,
+        ),
+    )
 
 
 def _states_dir() -> Path:
@@ -1184,7 +1218,7 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     ]
     summary["vs_base"] = summary["rate"] - summary["base_rate"].astype(float)
 
-    out_dir = workspace.reports_dir() / f"ablate-{cfg.study}"
+    out_dir = report_dir(cfg.study, cfg.task)
     out_dir.mkdir(parents=True, exist_ok=True)
     rep = stagewise_success(
         [outputs[j.name]["eval_store"] for j in arms], [outputs[j.name]["arm"] for j in arms]

@@ -1,0 +1,86 @@
+"""Paired comparison of ablation arms on the same rollouts (reports/ablation.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from _report_data import eval_episode, write_store
+from scipy.stats import binomtest
+
+from crdagger.reports.ablation import ArmEval, paired_comparison
+from crdagger.reports.common import InputError
+
+
+def _store(tmp_path, name, outcomes, seeds=None):
+    eps = []
+    for case, ok in enumerate(outcomes):
+        ep = eval_episode(name, {"aligned": True, "seated": bool(ok)})
+        ep.meta = dataclasses.replace(
+            ep.meta, case_index=case, seed=(seeds or list(range(100, 200)))[case]
+        )
+        eps.append(ep)
+    return write_store(tmp_path / f"{name}.zarr", eps)
+
+
+def test_paired_difference_wins_losses_and_exact_mcnemar(tmp_path):
+    base = _store(tmp_path, "base", [0, 0, 0, 0, 0, 0, 1, 1, 0, 0])
+    arm = _store(tmp_path, "arm", [1, 1, 1, 1, 1, 0, 1, 0, 0, 0])
+    rep = paired_comparison([ArmEval("base", 0, base), ArmEval("arm", 0, arm, "base")])
+    (row,) = rep.tables["paired"].to_dict("records")
+    assert (row["arm"], row["reference"], row["pairs"]) == ("arm", "base", 10)
+    assert (row["wins"], row["losses"]) == (5, 1)
+    assert row["difference"] == pytest.approx(0.6 - 0.2)
+    assert row["mcnemar_p"] == pytest.approx(binomtest(5, 6).pvalue)  # 0.21875
+    assert row["ci_low"] < row["difference"] < row["ci_high"]
+    again = paired_comparison([ArmEval("base", 0, base), ArmEval("arm", 0, arm, "base")])
+    assert again.tables["paired"].equals(rep.tables["paired"])  # seeded bootstrap
+    files = rep.save(tmp_path / "out")
+    assert {"paired.png", "paired.csv", "headline.csv", "pairs.csv", "summary.json"} <= set(files)
+    rep.close()
+
+
+def test_identical_arms_differ_by_exactly_zero(tmp_path):
+    a = _store(tmp_path, "a", [1, 0, 1, 0, 1])
+    b = _store(tmp_path, "b", [1, 0, 1, 0, 1])
+    rep = paired_comparison([ArmEval("a", 0, a), ArmEval("b", 0, b, "a")])
+    (row,) = rep.tables["paired"].to_dict("records")
+    assert row["difference"] == row["ci_low"] == row["ci_high"] == 0.0
+    assert (row["wins"], row["losses"], row["mcnemar_p"]) == (0, 0, 1.0)
+    rep.close()
+
+
+def test_repeats_pool_and_against_names_the_reference(tmp_path):
+    arms = []
+    for s in (0, 1):
+        d = tmp_path / f"s{s}"
+        d.mkdir()
+        arms += [
+            ArmEval("base", s, _store(d, "base", [0, 0, 0, 0])),
+            ArmEval("force", s, _store(d, "force", [1, 1, 1, 0]), "base"),
+            ArmEval("no-force", s, _store(d, "no-force", [1, 0, 0, 0]), "base"),
+        ]
+    rep = paired_comparison(arms, against="no-force")
+    t = rep.tables["paired"].set_index("arm")
+    assert set(t.index) == {"base", "force"}  # the reference itself is not compared
+    assert t.loc["force", "pairs"] == 8 and t.loc["force", "seeds"] == 2
+    assert t.loc["force", "difference"] == pytest.approx(0.5)
+    assert (t.loc["force", "wins"], t.loc["force", "losses"]) == (4, 0)
+    assert t.loc["base", "difference"] == pytest.approx(-0.25)
+    rep.close()
+
+
+def test_arms_that_did_not_meet_the_same_rollouts_are_refused(tmp_path):
+    base = _store(tmp_path, "base", [0, 0, 0])
+    other = _store(tmp_path, "other", [1, 1, 1], seeds=[7, 8, 9])
+    short = _store(tmp_path, "short", [1, 1])
+    with pytest.raises(InputError, match="not evaluated on the same episodes"):
+        paired_comparison([ArmEval("base", 0, base), ArmEval("other", 0, other, "base")])
+    with pytest.raises(InputError, match="not evaluated on the same episodes"):
+        paired_comparison([ArmEval("base", 0, base), ArmEval("short", 0, short, "base")])
+    with pytest.raises(InputError, match="no 'base' arm with that seed"):
+        paired_comparison([ArmEval("base", 0, base), ArmEval("other", 1, other, "base")])
+    with pytest.raises(InputError, match="no arm 'nope'"):
+        paired_comparison([ArmEval("base", 0, base)], against="nope")
+    with pytest.raises(InputError, match="every arm is a base arm"):
+        paired_comparison([ArmEval("base", 0, base)])
