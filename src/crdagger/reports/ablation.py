@@ -151,14 +151,17 @@ def paired_comparison(
         "against": against,
         "arms": {r["arm"]: {k: v for k, v in r.items() if k != "arm"} for r in rows},
     }
+    pct = lambda x: f"{100 * x:.0f}%"  # noqa: E731
     headline = pd.DataFrame(
         {
             "arm": table["arm"],
             "vs": table["reference"],
             "pairs": table["pairs"],
-            "rate": [f"{100 * r:.0f}%" for r in table["rate"]],
-            "vs rate": [f"{100 * r:.0f}%" for r in table["reference_rate"]],
-            "difference [95% CI]": [
+            "rate (vs)": [
+                f"{pct(r)} ({pct(q)})"
+                for r, q in zip(table["rate"], table["reference_rate"], strict=True)
+            ],
+            "Δ pts [95% CI]": [
                 f"{100 * d:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}]"
                 for d, lo, hi in zip(
                     table["difference"], table["ci_low"], table["ci_high"], strict=True
@@ -167,7 +170,7 @@ def paired_comparison(
             "wins/losses": [
                 f"{w}/{n}" for w, n in zip(table["wins"], table["losses"], strict=True)
             ],
-            "McNemar p": [f"{p:.2g}" for p in table["mcnemar_p"]],
+            "p": [f"{p:.2g}" for p in table["mcnemar_p"]],
         }
     )
     return Report(
