@@ -165,14 +165,18 @@ def _arms(res) -> list[str]:
 
 
 def test_decomposition_trains_on_one_store_labelled_both_ways(home):
-    res = run_ablation(tiny("decomposition"), get_tracker(no_track=True))
+    # its own small batch (one whole-episode correction): the workspace's latest corrections
+    # store depends on which tests ran before
+    res = run_ablation(
+        tiny("decomposition", episodes=2, whole_episode=1), get_tracker(no_track=True)
+    )
     assert not res.failed, res.failed
     assert _arms(res) == ["base", "zero-label", "whole-episode"]
     import json
 
     outputs = json.loads((res.directory / "state.json").read_text())["outputs"]
     # one store labelled twice: zero-label trains on every frame (uncorrected ones with a zero
-    # label), whole-episode only on the corrected segments and the one whole-episode episode
+    # label), whole-episode only on the corrected segments and the whole-episode episode
     zl, we = outputs["labels-zero-label"], outputs["labels-whole-episode"]
     assert (zl["strategy"], we["strategy"]) == ("zero-label", "whole-episode")
     assert zl["lookahead_ms"] == we["lookahead_ms"]
