@@ -70,6 +70,48 @@ def test_shared_store_studies_share_one_labelled_store():
     assert by_name(jobs)["collect-shared"].params["episodes"] == 8
 
 
+def test_a_fixed_lookahead_reaches_every_labels_job_that_does_not_vary_it():
+    assert (
+        by_name(plan_jobs(AblationConfig(study="sampling"), ctx()))["labels-whole-episode"].params[
+            "lookahead_ms"
+        ]
+        == "auto"
+    )
+    for study in ("sampling", "update-method", "correction-method"):
+        jobs = plan_jobs(AblationConfig(study=study, lookahead_ms=100), ctx())
+        labels = [j for j in jobs if j.kind == "labels"]
+        assert labels and all(j.params["lookahead_ms"] == 100.0 for j in labels), study
+    # the tracking study varies it itself: its look-ahead arms stay estimated, the others 0
+    jobs = plan_jobs(AblationConfig(study="tracking", lookahead_ms=100), ctx())
+    assert {j.params["lookahead_ms"] for j in jobs if j.kind == "labels"} == {"auto", 0.0}
+    with pytest.raises(SpecError, match="lookahead_ms must be in"):
+        AblationConfig(study="sampling", lookahead_ms=-5)
+
+
+def test_resume_accepts_a_study_started_before_a_setting_existed(tmp_path, monkeypatch):
+    """A state written before ``lookahead_ms`` existed resumes when it is left at its default."""
+    from crdagger.studies import ablate
+    from crdagger.tracking import get_tracker
+    from crdagger.workspace import MissingStepError
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    cfg = AblationConfig(study="sampling", task="gear-insert")
+    old = {k: v for k, v in cfg.identity().items() if k != "lookahead_ms"}
+    d = tmp_path / "data" / "ablations" / "sampling-gear-insert-20260101T000000000000Z"
+    d.mkdir(parents=True)
+    ablate.AblationState(directory=d, config=old).save()
+    # nothing to resolve in this empty workspace: resuming gets past the settings check and
+    # stops at the first missing input (the base policy), naming the step to run
+    with pytest.raises(MissingStepError, match="crdagger train --method base"):
+        ablate.run_ablation(cfg, get_tracker(no_track=True), resume=True)
+    with pytest.raises(SpecError, match="lookahead_ms: None -> 100"):
+        ablate.run_ablation(
+            AblationConfig(study="sampling", task="gear-insert", lookahead_ms=100),
+            get_tracker(no_track=True),
+            resume=True,
+        )
+
+
 def test_decomposition_labels_one_store_both_ways_and_needs_whole_episodes():
     jobs = by_name(
         plan_jobs(AblationConfig(study="decomposition", episodes=10), ctx(corrections=None))

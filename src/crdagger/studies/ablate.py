@@ -62,7 +62,7 @@ import re
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -164,6 +164,11 @@ def _whole(cfg: AblationConfig, task: str, n: int) -> int:
     if cfg.whole_episode is not None:
         return min(cfg.whole_episode, n)
     return 0 if _strategy(cfg, task) == "zero-label" else round(0.3 * n)
+
+
+def _lookahead(cfg: AblationConfig) -> float | str:
+    """The labels' look-ahead of the studies that do not vary it: the spec's, else estimated."""
+    return "auto" if cfg.lookahead_ms is None else float(cfg.lookahead_ms)
 
 
 def _slug(variant: str) -> str:
@@ -288,7 +293,7 @@ def plan_jobs(cfg: AblationConfig, ctx: StudyContext) -> list[Job]:
                     f"labels-{st}",
                     source,
                     st,
-                    "auto",
+                    _lookahead(cfg),
                     cfg.seed,
                     deps,
                     require_whole=(study == "decomposition" and st == "whole-episode"),
@@ -369,7 +374,7 @@ def plan_jobs(cfg: AblationConfig, ctx: StudyContext) -> list[Job]:
                         lab,
                         f"@collect-{c}-s{s}.store",
                         st,
-                        "auto",
+                        _lookahead(cfg),
                         s,
                         (f"collect-{c}-s{s}",),
                         modes=ALL_MODES,
@@ -1014,6 +1019,10 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
 
     task = cfg.task
     state = latest_state(cfg.study, task) if resume else None
+    if state is not None:
+        # a setting added after the study started counts as its default there
+        defaults = {f.name: f.default for f in fields(AblationConfig) if f.default is not MISSING}
+        state.config = {k: state.config.get(k, defaults.get(k)) for k in cfg.identity()}
     if state is not None and state.config != cfg.identity():
         diff = [
             f"{k}: {state.config.get(k)!r} -> {v!r}"

@@ -35,6 +35,7 @@ TOML (``tomllib``), with the fields grouped into sections::
     max_steps = 2000
     kl_weight = 1.0
     strategy = "zero-label"        # default: the task's (zero-label for book-flip)
+    lookahead_ms = 100             # labels' look-ahead Δt (eq. 3; default: estimated, "auto")
 
 Unknown keys, sections and wrongly typed values are refused with the key's name and the valid
 ones, before anything runs.
@@ -96,6 +97,9 @@ class AblationConfig:
     kl_weight: finetune-kl's regulariser weight.
     strategy: decomposition strategy of the studies that do not vary it (None: the task's, as
         the paper's Appendix: zero-label for book-flip, whole-episode elsewhere).
+    lookahead_ms: the labels' look-ahead Δt of eq. 3 [ms] for the studies that do not vary it
+        (None: estimated from the store's correction-free frames). The residual is executed
+        that far ahead (see :mod:`crdagger.runtime.stack`).
     description: free text (from the spec file).
     """
 
@@ -122,6 +126,7 @@ class AblationConfig:
     max_steps: int | None = None
     kl_weight: float = 1.0
     strategy: str | None = None
+    lookahead_ms: float | None = None
     description: str = ""
     spec_file: str | None = field(default=None, compare=False)
 
@@ -154,6 +159,10 @@ class AblationConfig:
             raise SpecError(f"episode_s must be > 0, got {self.episode_s}")
         if self.strategy not in (None, "zero-label", "whole-episode"):
             raise SpecError(f"strategy must be zero-label or whole-episode, got {self.strategy!r}")
+        if self.lookahead_ms is not None and not (
+            math.isfinite(self.lookahead_ms) and 0 <= self.lookahead_ms <= 1000
+        ):
+            raise SpecError(f"lookahead_ms must be in [0, 1000] ms, got {self.lookahead_ms}")
         if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
             raise SpecError(f"kl_weight must be >= 0, got {self.kl_weight}")
         if self.variants is not None:
@@ -204,6 +213,7 @@ SECTIONS: dict[str, dict[str, tuple[type, ...]]] = {
         "max_steps": (int,),
         "kl_weight": (int, float),
         "strategy": (str,),
+        "lookahead_ms": (int, float),
     },
 }
 
