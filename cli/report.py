@@ -326,6 +326,14 @@ def ablation_cmd(
         str | None,
         typer.Option(help="Compare every arm with this one (default: each arm's matched base)."),
     ] = None,
+    study_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--study-dir",
+            help="An earlier run of the study: its data/ablations/<study>-<task>-<stamp> "
+            "directory (default: the latest).",
+        ),
+    ] = None,
     out: Out = None,
     json: Json = False,
     no_track: NoTrack = False,
@@ -338,14 +346,26 @@ def ablation_cmd(
 
     if study not in STUDIES:
         fail(f"unknown ablation {study!r}; valid: {', '.join(STUDIES)}")
-    t = _task(task)
-    state = latest_state(study, t)
+    if study_dir is not None:
+        from crdagger.studies.ablate import AblationState
+
+        if not (study_dir / "state.json").is_file():
+            fail(f"{study_dir} is not an ablation run directory (no state.json)")
+        state = AblationState.load(study_dir)
+        if state.config.get("study") != study:
+            fail(f"{study_dir} is a {state.config.get('study')} ablation, not {study}")
+        t = state.config.get("task") or _task(task)
+    else:
+        t = _task(task)
+        state = latest_state(study, t)
     if state is None:
         fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
     arms = arm_evals(state)
     if not arms:
-        fail(f"the {study} ablation in {state.directory} has no evaluated arm yet: run "
-             f"`crdagger ablate {study} --task {t} --resume`")
+        fail(
+            f"the {study} ablation in {state.directory} has no evaluated arm yet: run "
+            f"`crdagger ablate {study} --task {t} --resume`"
+        )
     rep = _build(
         paired_comparison,
         arms,

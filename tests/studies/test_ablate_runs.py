@@ -85,6 +85,23 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     assert set(paired["arms"]) == {"uniform", "around-onset", "post-onset"}
     assert all(a["reference"] == "base" and a["pairs"] == 1 for a in paired["arms"].values())
     assert (res.report_dir / "paired" / "paired.png").stat().st_size > 0
+    named = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "ablation",
+            "sampling",
+            "--study-dir",
+            str(res.directory),
+            "--json",
+            "--no-track",
+        ],
+    )
+    assert named.exit_code == 0 and json.loads(named.output)["arms"] == paired["arms"]
+    wrong = CliRunner().invoke(
+        app, ["report", "ablation", "tracking", "--study-dir", str(res.directory), "--no-track"]
+    )
+    assert wrong.exit_code != 0 and "is a sampling ablation, not tracking" in wrong.output
 
     again = run_ablation(tiny("sampling", workers=2), get_tracker(), resume=True)
     assert again.ran == [] and set(again.reused) == expected
