@@ -226,3 +226,14 @@ def test_cli_reports_a_bad_spec_and_a_missing_ray_clearly(tmp_path, monkeypatch)
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     r = CliRunner().invoke(app, ["ablate", "sampling", "--executor", "ray", "--no-track"])
     assert r.exit_code == 2 and "pip install ray" in out(r)
+
+
+def test_retrain_trains_from_scratch_at_the_base_learning_rate():
+    from crdagger.studies.ablate import _fit
+    from crdagger.studies.pipeline import PipelineConfig
+    from crdagger.training.fit import FitConfig
+
+    cfg = AblationConfig(study="update-method", retrain_epochs=7, finetune_epochs=3)
+    retrain, finetune = _fit(cfg, "retrain", 2), _fit(cfg, "finetune", 2)
+    assert (retrain.lr, retrain.epochs, retrain.seed) == (PipelineConfig.base_lr, 7, 2)
+    assert (finetune.lr, finetune.epochs) == (FitConfig.lr, 3)  # small steps from the base

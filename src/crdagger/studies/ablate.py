@@ -606,6 +606,7 @@ def _runtime(cfg: AblationConfig, law: str | None):
 
 
 def _fit(cfg: AblationConfig, method: str, seed: int):
+    from crdagger.studies.pipeline import PipelineConfig
     from crdagger.training.fit import FitConfig
 
     kw: dict[str, Any] = {"seed": seed}
@@ -615,9 +616,9 @@ def _fit(cfg: AblationConfig, method: str, seed: int):
         kw["max_steps"] = cfg.max_steps
     if method in RESIDUAL_METHODS:  # the residual's own defaults (ResidualTrainConfig)
         return FitConfig(epochs=cfg.residual_epochs, warmup_steps=50, ema=False, **kw)
-    return FitConfig(
-        epochs=cfg.retrain_epochs if method == "retrain" else cfg.finetune_epochs, **kw
-    )
+    if method == "retrain":  # from scratch, so at the base's learning rate (docs/training.md)
+        return FitConfig(epochs=cfg.retrain_epochs, lr=PipelineConfig.base_lr, **kw)
+    return FitConfig(epochs=cfg.finetune_epochs, **kw)
 
 
 def _fresh(path: Path) -> Path:
