@@ -327,43 +327,62 @@ def ablation_cmd(
         typer.Option(help="Compare every arm with this one (default: each arm's matched base)."),
     ] = None,
     study_dir: Annotated[
-        Path | None,
+        list[Path] | None,
         typer.Option(
             "--study-dir",
-            help="An earlier run of the study: its data/ablations/<study>-<task>-<stamp> "
-            "directory (default: the latest).",
+            help="A run of the study: its data/ablations/<study>-<task>-<stamp> directory "
+            "(default: the latest). Repeat to pool runs that hold other seeds.",
         ),
     ] = None,
     out: Out = None,
     json: Json = False,
     no_track: NoTrack = False,
 ) -> None:
-    """Paired comparison of the latest run of an ablation: each arm vs its matched base (or
-    --against ARM) on the same rollouts — difference, bootstrap 95% CI, wins/losses, McNemar p."""
+    """Paired comparison of the latest run of an ablation (or of the --study-dir runs, pooled):
+    each arm vs its matched base (or --against ARM) on the same rollouts — difference,
+    bootstrap 95% CI, wins/losses, McNemar p."""
     from crdagger.reports.ablation import paired_comparison
     from crdagger.studies.ablate import arm_evals, latest_state, report_dir
     from crdagger.studies.specs import STUDIES
 
     if study not in STUDIES:
         fail(f"unknown ablation {study!r}; valid: {', '.join(STUDIES)}")
-    if study_dir is not None:
+    if study_dir:
         from crdagger.studies.ablate import AblationState
 
-        if not (study_dir / "state.json").is_file():
-            fail(f"{study_dir} is not an ablation run directory (no state.json)")
-        state = AblationState.load(study_dir)
-        if state.config.get("study") != study:
-            fail(f"{study_dir} is a {state.config.get('study')} ablation, not {study}")
-        t = state.config.get("task") or _task(task)
+        states = []
+        for d in study_dir:
+            if not (d / "state.json").is_file():
+                fail(f"{d} is not an ablation run directory (no state.json)")
+            st = AblationState.load(d)
+            if st.config.get("study") != study:
+                fail(f"{d} is a {st.config.get('study')} ablation, not {study}")
+            states.append(st)
+        tasks = {st.config.get("task") for st in states}
+        if len(tasks) > 1:
+            fail(
+                f"the --study-dir runs are of different tasks ({', '.join(sorted(map(str, tasks)))})"
+            )
+        t = tasks.pop() or _task(task)
     else:
         t = _task(task)
-        state = latest_state(study, t)
-    if state is None:
-        fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
-    arms = arm_evals(state)
+        latest = latest_state(study, t)
+        if latest is None:
+            fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
+        states = [latest]
+    arms, seen = [], {}
+    for st in states:
+        for a in arm_evals(st):
+            if (a.arm, a.seed) in seen:
+                fail(
+                    f"{a.arm} seed {a.seed} is in both {seen[a.arm, a.seed]} and {st.directory}: "
+                    "pool runs that hold different seeds"
+                )
+            seen[a.arm, a.seed] = st.directory
+            arms.append(a)
     if not arms:
         fail(
-            f"the {study} ablation in {state.directory} has no evaluated arm yet: run "
+            f"the {study} ablation in {states[0].directory} has no evaluated arm yet: run "
             f"`crdagger ablate {study} --task {t} --resume`"
         )
     rep = _build(
@@ -378,5 +397,9 @@ def ablation_cmd(
         out if out is not None else report_dir(study, t) / "paired",
         json,
         no_track,
-        {"study": study, "against": against or "matched base", "state": str(state.directory)},
+        {
+            "study": study,
+            "against": against or "matched base",
+            "state": [str(st.directory) for st in states],
+        },
     )
