@@ -11,6 +11,12 @@ Three strategies over the frames of correction episodes:
 The authors' code duplicates the onset sample and the next 10-20 query steps 4x; at the 50 Hz
 residual rate the default 0.3 s window is 15 steps. Weights are returned per frame and turned
 into draws with replacement, so the realised frequency of a frame is its weight / total.
+
+Under the whole-episode decomposition only corrected frames are trained on, so there is nothing
+before an onset to weight (a whole-episode correction starts at the episode's start):
+``around-onset`` then draws exactly what ``post-onset`` draws (measured: identical models and
+rollouts on the gear). The two differ only on zero-label data, where uncorrected frames before
+an onset are training frames.
 """
 
 from __future__ import annotations
