@@ -370,16 +370,7 @@ def ablation_cmd(
         if latest is None:
             fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
         states = [latest]
-    arms, seen = [], {}
-    for st in states:
-        for a in arm_evals(st):
-            if (a.arm, a.seed) in seen:
-                fail(
-                    f"{a.arm} seed {a.seed} is in both {seen[a.arm, a.seed]} and {st.directory}: "
-                    "pool runs that hold different seeds"
-                )
-            seen[a.arm, a.seed] = st.directory
-            arms.append(a)
+    arms = [a for st in states for a in arm_evals(st)]  # paired_comparison refuses duplicates
     if not arms:
         fail(
             f"the {study} ablation in {states[0].directory} has no evaluated arm yet: run "

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import binomtest
 
+from crdagger.data.store import EpisodeStore
 from crdagger.reports.common import InputError, Report, StoreLike, input_record, open_store, pyplot
 
 __all__ = ["ArmEval", "paired_comparison", "paired_outcomes"]
@@ -37,7 +38,8 @@ class ArmEval:
     matched: str | None = None
 
 
-def _outcomes(a: ArmEval) -> pd.DataFrame:
+def _read(a: ArmEval) -> tuple[EpisodeStore, pd.DataFrame]:
+    """The arm's store and one row per rollout: ``case``, ``visit``, ``episode_seed``, ``success``."""
     s = open_store(a.store)
     rows = []
     for i in s.episode_ids:
@@ -50,17 +52,14 @@ def _outcomes(a: ArmEval) -> pd.DataFrame:
     df = pd.DataFrame(rows)
     # a case list shorter than the rollouts is cycled: the k-th visit of a case pairs with the k-th
     df["visit"] = df.groupby("case").cumcount()
-    return df
+    return s, df
 
 
-def paired_outcomes(arm: ArmEval, ref: ArmEval) -> pd.DataFrame:
-    """Episode pairs of two arms of the same repeat: ``case``, ``visit``, ``arm``, ``ref``
-    (successes). Raises :class:`InputError` when they did not meet the same episodes."""
+def _pair(arm: ArmEval, ref: ArmEval, a: pd.DataFrame, r: pd.DataFrame) -> pd.DataFrame:
     if arm.seed != ref.seed:
         raise InputError(
             f"{arm.arm} (seed {arm.seed}) and {ref.arm} (seed {ref.seed}) are not the same repeat"
         )
-    a, r = _outcomes(arm), _outcomes(ref)
     m = a.merge(r, on=["case", "visit"], suffixes=("_arm", "_ref"), how="inner")
     if (
         len(m) != len(a)
@@ -74,6 +73,12 @@ def paired_outcomes(arm: ArmEval, ref: ArmEval) -> pd.DataFrame:
     return pd.DataFrame(
         {"case": m["case"], "visit": m["visit"], "arm": m["success_arm"], "ref": m["success_ref"]}
     )
+
+
+def paired_outcomes(arm: ArmEval, ref: ArmEval) -> pd.DataFrame:
+    """Episode pairs of two arms of the same repeat: ``case``, ``visit``, ``arm``, ``ref``
+    (successes). Raises :class:`InputError` when they did not meet the same episodes."""
+    return _pair(arm, ref, _read(arm)[1], _read(ref)[1])
 
 
 def paired_comparison(
@@ -93,7 +98,15 @@ def paired_comparison(
     arms = list(arms)
     if not arms:
         raise InputError("no evaluated arms to compare")
-    by = {(a.arm, a.seed): a for a in arms}
+    by: dict[tuple[str, int], ArmEval] = {}
+    for a in arms:
+        if (a.arm, a.seed) in by:
+            raise InputError(
+                f"{a.arm} seed {a.seed} is given twice ({by[a.arm, a.seed].store} and "
+                f"{a.store}): pool runs that hold different seeds"
+            )
+        by[a.arm, a.seed] = a
+    read = {key: _read(a) for key, a in by.items()}  # each store once
     names = list(dict.fromkeys(a.arm for a in arms))
     if against is not None and against not in names:
         raise InputError(f"no arm {against!r} to compare against; arms: {', '.join(names)}")
@@ -111,7 +124,7 @@ def paired_comparison(
             ref = by.get((ref_name, a.seed))
             if ref is None:
                 raise InputError(f"arm {name} seed {a.seed}: no {ref_name!r} arm with that seed")
-            p = paired_outcomes(a, ref)
+            p = _pair(a, ref, read[a.arm, a.seed][1], read[ref_name, a.seed][1])
             p.insert(0, "seed", a.seed)
             pairs.append(p)
         if not pairs:
@@ -142,9 +155,8 @@ def paired_comparison(
         )
     if not rows:
         raise InputError("nothing to compare: every arm is a base arm; name one with --against")
-    for a in arms:
-        s = open_store(a.store)
-        inputs.append(input_record(f"{a.arm}-s{a.seed}", s, s.episode_ids))
+    for (arm, seed), (store, _) in read.items():
+        inputs.append(input_record(f"{arm}-s{seed}", store, store.episode_ids))
     table = pd.DataFrame(rows)
     fig = _plot(table, title)
     summary = {
