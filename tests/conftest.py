@@ -12,3 +12,19 @@ def _isolated_workspace(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("CRDAGGER_HOME", str(home))
     monkeypatch.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+
+
+@pytest.fixture
+def analysis_script(monkeypatch, capsys):
+    """Run ``experiments/analysis/NAME ARG`` as a script; returns its printed lines."""
+    import runpy
+    from pathlib import Path
+
+    def run(name: str, arg) -> list[str]:
+        path = Path(__file__).parents[1] / "experiments" / "analysis" / name
+        monkeypatch.setattr("sys.argv", [str(path), str(arg)])
+        capsys.readouterr()
+        runpy.run_path(str(path), run_name="__main__")
+        return capsys.readouterr().out.splitlines()
+
+    return run

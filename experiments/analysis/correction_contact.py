@@ -32,14 +32,18 @@ def main(path: str) -> None:
             first = float(t[a + np.argmax(touching)] - t[a]) if touching.any() else np.nan
             before = force[max(a - int(0.05 / (t[1] - t[0])), 0) : a + 1].max()
             rows[kind].append((float(before > CONTACT_N), float(touching.mean()), first))
+    if not any(rows.values()):
+        print(f"no corrections recorded in {path}")
     for kind, r in rows.items():
         if not r:
             continue
         x = np.array(r)
+        came = x[np.isfinite(x[:, 2]), 2]
+        first = f"median {np.median(came):.2f} s" if len(came) else "-"
         print(
             f"{kind:13s} {len(x):3d} corrections | in contact at onset {x[:, 0].mean():.0%} | "
             f"corrected frames in contact {x[:, 1].mean():.0%} | first contact after onset "
-            f"median {np.nanmedian(x[:, 2]):.2f} s, never {np.isnan(x[:, 2]).mean():.0%}"
+            f"{first}, never {np.isnan(x[:, 2]).mean():.0%}"
         )
 
 

@@ -60,6 +60,23 @@ def test_button_segments_line_up_with_the_recorded_force(corrected):
     assert f[held].mean() > 1.0
 
 
+def test_correction_contact_analysis_reads_the_recorded_correction(corrected, tmp_path, analysis_script):
+    from crdagger.data.store import EpisodeStore
+
+    rec, human, _ = corrected
+    store = EpisodeStore.create(tmp_path / "c.zarr", "gear-insert")
+    with store.writer() as w:
+        w.append(rec.to_episode())
+    (line,) = analysis_script("correction_contact.py", tmp_path / "c.zarr")
+    robot = rec.streams["robot"]
+    c = human.corrections[0]
+    seg = (robot["t"] >= c["start_s"]) & (robot["t"] < c["end_s"])
+    touching = np.linalg.norm(robot["wrench_contact"][seg, :3], axis=1) > 1.0
+    assert line.split()[:3] == ["delta", str(len(human.corrections)), "corrections"]
+    if len(human.corrections) == 1:
+        assert f"corrected frames in contact {touching.mean():.0%}" in line
+
+
 def test_reaction_delay_before_the_press(gear):
     """The button goes down between reaction_min and reaction_max after the cue first fires."""
 

@@ -137,7 +137,7 @@ def test_policy_head_resume_reruns_only_the_failed_child(home, monkeypatch):
     assert list(second.summary["arm"]) == ["base", "mlp", "gaussian", "flow"]
 
 
-def test_update_method_every_method_end_to_end(home):
+def test_update_method_every_method_end_to_end(home, analysis_script):
     res = run_ablation(tiny("update-method"), get_tracker(no_track=True))
     assert not res.failed, res.failed
     assert list(res.summary["arm"]) == [
@@ -150,6 +150,15 @@ def test_update_method_every_method_end_to_end(home):
     ]
     per = res.per_seed
     assert (per.groupby("arm")["n"].first() == 1).all()
+
+    # the post-hoc analysis of docs/training.md reads this study's evaluation stores
+    lines = analysis_script("residual_on_axis.py", res.directory)
+    assert [line.split()[0] for line in lines] == [
+        "compliant-residual-s0",
+        "residual-s0",
+        "compliant-residual",
+        "residual",
+    ]
 
 
 def test_batch_size_one_batch_vs_small_batches(home):
