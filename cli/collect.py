@@ -10,6 +10,7 @@ import typer
 from crdagger.cli.common import console, fail, print_json
 
 MODES = ("expert", "none", "delta", "takeover", "offline")
+CASE_SETS = ("train", "deploy", "test")
 KIND = {"expert": "demos", "none": "rollouts", "delta": "corrections", "takeover": "corrections", "offline": "corrections"}
 
 
@@ -34,7 +35,7 @@ def collect(
     whole_episode: Annotated[int, typer.Option("--whole-episode", help="With delta: this many episodes are corrected throughout (button held).")] = 0,
     out: Annotated[Path | None, typer.Option("--out", help="Episode store to create or append to (default: a new store under data/stores/<task>/).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of cases, policy variation, noise and the human.")] = 0,
-    cases: Annotated[str, typer.Option("--cases", help="train (fresh training cases) or test (the fixed test list).")] = "train",
+    cases: Annotated[str | None, typer.Option("--cases", help="train (fresh training cases), deploy (fresh cases from the test distribution) or test (the fixed test list). Default: train for expert demos, deploy for corrections and rollouts.")] = None,
     case_seed: Annotated[int | None, typer.Option("--case-seed", help="With --cases test: a fresh test list drawn with this seed.")] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
@@ -45,8 +46,8 @@ def collect(
 
     if mode not in MODES:
         fail(f"unknown mode {mode!r}; valid: {', '.join(MODES)}")
-    if cases not in ("train", "test"):
-        fail(f"unknown --cases {cases!r}; valid: train, test")
+    if cases is not None and cases not in CASE_SETS:
+        fail(f"unknown --cases {cases!r}; valid: {', '.join(CASE_SETS)}")
     if episodes < 1:
         fail(f"--episodes must be >= 1, got {episodes}")
     task = task or workspace.default_task()
@@ -62,7 +63,7 @@ def collect(
         return
     from rich.table import Table
 
-    table = Table(title=f"{t.name}: {mode} with {payload['policy']} — stage-wise success ({cases} cases)")
+    table = Table(title=f"{t.name}: {mode} with {payload['policy']} — stage-wise success ({payload['cases']} cases)")
     for col in ("stage", "success", "rate", "95% CI (Wilson)"):
         table.add_column(col, justify="left" if col == "stage" else "right")
     for s, (k, n, lo, hi) in summary.rates().items():
@@ -86,7 +87,7 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
         cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode)
     except ValueError as e:
         fail(str(e))
-    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cases, "case_seed": case_seed, "seed": seed}
+    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed}
     tracker = get_tracker(no_track=no_track)
     with tracker.run(f"collect-{mode}-{t.name}", t.name, params=params, tags={"crdagger.step": "collect", "crdagger.task": t.name}) as mlrun:
         for p in (pol, residual):
@@ -116,7 +117,7 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
         mlrun.log_metrics({f"rate.{s}": k / n for s, (k, n, _, _) in rates.items()})
         mlrun.log_output("dataset", str(out), digest=EpisodeStore.open(out).digest())
     payload = {
-        "task": t.name, "mode": mode, "policy": cfg.spec.label, "episodes": len(ids), "store": str(out),
+        "task": t.name, "mode": mode, "policy": cfg.spec.label, "cases": cfg.cases, "episodes": len(ids), "store": str(out),
         "episode_ids": ids, "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,
         "rollouts_observed": summary.rollouts_observed, "failures_found": summary.failures_found,
         "stages": {s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]} for s, (k, n, lo, hi) in rates.items()},

@@ -105,6 +105,17 @@ def test_same_seed_gives_identical_collections(gear):
             for k in ra.streams[s]:
                 np.testing.assert_array_equal(ra.streams[s][k], rb.streams[s][k])
         assert ra.meta["corrections"] == rb.meta["corrections"]
+        # corrections are collected where the policy is deployed (the elevated test board)
+        assert ra.meta["case"]["split"] == "deploy" and ra.meta["case"]["elevation_m"] == pytest.approx(0.03)
+
+
+def test_demos_come_from_training_cases_and_everything_else_from_deployment():
+    assert CollectConfig(mode="expert").cases == "train"
+    for mode in ("none", "delta", "takeover", "offline"):
+        assert CollectConfig(mode=mode).cases == "deploy"
+    assert CollectConfig(mode="delta", cases="train").cases == "train"
+    with pytest.raises(ValueError, match="cases must be one of train, deploy, test"):
+        CollectConfig(mode="delta", cases="eval")
 
 
 def test_whole_episode_mode_holds_the_button_throughout(gear):
@@ -133,6 +144,7 @@ def test_takeover_zeroes_stiffness_while_held(gear):
     (["collect", "--task", "gear-insert", "--policy", "/nonexistent/ckpt"], "neither"),
     (["collect", "--task", "nope"], "unknown task"),
     (["collect", "--task", "gear-insert", "--mode", "none", "--policy", "degraded-expert", "--whole-episode", "1"], "delta-mode"),
+    (["collect", "--task", "gear-insert", "--policy", "degraded-expert", "--cases", "eval"], "valid: train, deploy, test"),
 ])
 def test_collect_bad_input(tmp_path, monkeypatch, args, msg):
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))

@@ -34,6 +34,22 @@ def test_test_cases_are_fixed_and_fresh_ones_differ(name):
     assert t.case_from_json(a[3].to_json()) == a[3]
 
 
+@pytest.mark.parametrize("name", list(TASKS))
+def test_deployment_cases_come_from_the_test_distribution_but_never_replay_it(name):
+    t = get_task(name)
+    fixed = t.test_cases()
+    dep = t.deployment_cases(50, np.random.default_rng(3))
+    assert len(dep) == 50 and all(c.split == "deploy" and c.index == -1 for c in dep)
+    assert dep == t.deployment_cases(50, np.random.default_rng(3))  # seeded
+    assert not {c.seed for c in dep} & {c.seed for c in fixed}  # no evaluation case replayed
+    assert len({c.seed for c in dep}) == 50  # 50 distinct cases, not a list cycled
+    # every family of the test list, in about its proportion
+    fams = {c.family for c in fixed}
+    counts = {f: sum(c.family == f for c in dep) for f in fams}
+    assert all(abs(k - 50 / len(fams)) <= 0.4 * 50 / len(fams) for k in counts.values()), counts
+    assert t.case_from_json(dep[0].to_json()) == dep[0]
+
+
 def test_gear_test_cases_are_the_papers_shift():
     t = get_task("gear-insert")
     cases = t.test_cases()
@@ -42,6 +58,9 @@ def test_gear_test_cases_are_the_papers_shift():
     rng = np.random.default_rng(0)
     train = [t.sample_training_case(rng) for _ in range(20)]
     assert all(c.elevation_m == 0.0 and c.split == "train" for c in train)
+    # corrections are collected where the policy is deployed: on the elevated board
+    dep = t.deployment_cases(20, rng)
+    assert all(c.elevation_m == pytest.approx(0.03) for c in dep)
 
 
 def test_book_test_families_hold_unseen_books_and_training_does_not():

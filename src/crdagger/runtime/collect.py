@@ -29,7 +29,7 @@ from crdagger.runtime.policies import PolicyFactory, PolicySpec
 from crdagger.sim.tasks.base import Case, Task
 
 MODES = ("expert", "none", "delta", "takeover", "offline")
-CASE_SETS = ("train", "test")
+CASE_SETS = ("train", "deploy", "test")
 
 
 @dataclass
@@ -40,7 +40,11 @@ class CollectConfig:
         ignored for ``mode="expert"``.
     residual: a residual checkpoint on top of a base checkpoint (DAgger rounds > 1).
     episodes: how many episodes to store (with ``cases="test"``: the test list, cycled).
-    cases: ``train`` = fresh cases from the training distribution; ``test`` = the fixed list.
+    cases: ``train`` = fresh cases from the training distribution (where demos come from);
+        ``deploy`` = fresh cases from the test distribution (:meth:`Task.deployment_cases`:
+        where the policy is deployed, fails and is corrected — the paper collects its
+        corrections there); ``test`` = the fixed evaluation list. Default (None): ``train``
+        for expert demos, ``deploy`` for every other mode.
     seed: seeds case sampling, policy/expert variation, observation noise and the human.
     case_seed: with ``cases="test"``, draw a fresh list from the test distribution.
     whole_episode: with ``delta``, this many episodes are corrected throughout.
@@ -52,7 +56,7 @@ class CollectConfig:
     policy: str = "degraded-expert"
     residual: str | None = None
     episodes: int = 10
-    cases: str = "train"
+    cases: str | None = None
     seed: int = 0
     case_seed: int | None = None
     whole_episode: int = 0
@@ -62,8 +66,10 @@ class CollectConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; valid: {', '.join(MODES)}")
+        if self.cases is None:
+            self.cases = "train" if self.mode == "expert" else "deploy"
         if self.cases not in CASE_SETS:
-            raise ValueError(f"cases must be 'train' or 'test', got {self.cases!r}")
+            raise ValueError(f"cases must be one of {', '.join(CASE_SETS)}, got {self.cases!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if not (0 <= self.whole_episode <= self.episodes):
@@ -105,6 +111,8 @@ def plan_cases(task: Task, cfg: CollectConfig, n: int | None = None) -> list[tup
     if cfg.cases == "test":
         tc = task.test_cases(case_seed=cfg.case_seed)
         cases = [tc[i % len(tc)] for i in range(n)]
+    elif cfg.cases == "deploy":
+        cases = task.deployment_cases(n, rng)
     else:
         cases = [task.sample_training_case(rng) for _ in range(n)]
     return [(c, int(rng.integers(2**31))) for c in cases]

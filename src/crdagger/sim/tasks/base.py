@@ -10,8 +10,11 @@ A :class:`Task` defines, for one of the paper's manipulation problems:
   latched history plus the final physics state into ordered ``{stage: reached}`` (a stage counts
   only if every earlier stage did);
 - ``test_cases()``: a fixed seeded list of evaluation cases (the same for every method; pass
-  ``case_seed`` to draw fresh cases from the same test distribution) and
-  ``sample_training_case(rng)``: the separate distribution demos are collected on;
+  ``case_seed`` to draw fresh cases from the same test distribution),
+  ``sample_training_case(rng)``: the separate distribution demos are collected on, and
+  ``deployment_cases(n, rng)``: fresh cases from the test distribution — the conditions the
+  policy is deployed and corrected in (paper §5: corrections "target failure modes observed
+  during policy deployment"), never the fixed evaluation list itself;
 - ``observe``: the low-dimensional, *noisy* observation a camera-based policy would have (per-episode
   bias drawn at ``reset`` + per-frame noise; never privileged truth);
 - ``privileged``: true poses and contact state for the expert and the simulated human;
@@ -35,7 +38,7 @@ import numpy as np
 from crdagger.sim.robot import ServoConfig, SimRobot
 from crdagger.sim.scene import SceneSpec, build_model
 
-Split = Literal["test", "train"]
+Split = Literal["test", "train", "deploy"]
 EstimateSource = Literal["privileged", "observed"]
 
 
@@ -47,7 +50,8 @@ class Case:
         index: position in the fixed test list (``-1`` for training or freshly drawn cases).
         seed: seed of everything random inside the episode that the case fixes (perception bias,
             expert variation), so a test case replays identically for every method.
-        split: ``"test"`` or ``"train"``.
+        split: ``"test"`` (the fixed list or a fresh draw of it), ``"train"`` (demo cases) or
+            ``"deploy"`` (drawn from the test distribution for collecting corrections).
         family: the test-case family (e.g. ``"one-book-far"``), ``""`` if none.
     """
 
@@ -190,6 +194,19 @@ class Task(ABC):
                 )
             return list(self._test_cases)
         return self._make_test_cases(np.random.default_rng(case_seed))
+
+    def deployment_cases(self, n: int, rng: np.random.Generator) -> list[Case]:
+        """``n`` fresh cases from the test distribution (its families in their proportions,
+        new placements, perception biases and start poses), shuffled, ``split="deploy"``.
+        Drawn from ``rng``, never from the fixed list's seed, so corrections collected on them
+        do not replay an evaluation case."""
+        pool: list[Case] = []
+        while len(pool) < n:
+            pool += self._make_test_cases(rng)
+        return [
+            dataclasses.replace(pool[i], index=-1, split="deploy")
+            for i in rng.permutation(len(pool))[:n]
+        ]
 
     def test_case(self, index: int) -> Case:
         cases = self.test_cases()
