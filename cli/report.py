@@ -123,12 +123,15 @@ def _finish(
             }
         )
         return
+    import pandas as pd
     from rich.table import Table
 
     df = report.tables[_HEADLINE[report.name]]
     table = Table(title=f"{task}: {report.name}")
-    for c in df.columns:
-        table.add_column(str(c), justify="left" if df[c].dtype == object else "right")
+    for i, c in enumerate(df.columns):
+        # the first column names the row (an arm, a stage): wrap the numbers, never the name
+        numeric = pd.api.types.is_numeric_dtype(df[c])
+        table.add_column(str(c), justify="right" if numeric else "left", no_wrap=i == 0)
     for row in df.itertuples(index=False):
         table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
     console.print(table)
