@@ -75,10 +75,15 @@ def register_model_kind(
 
 
 def _ensure_builtin_kinds() -> None:
+    """The package's own kinds, registered on first use (imported lazily: torch models)."""
     if "diffusion" not in _KINDS:
         from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
 
         register_model_kind("diffusion", DiffusionConfig.from_json, DiffusionPolicy)
+    if "residual" not in _KINDS:
+        from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
+
+        register_model_kind("residual", ResidualConfig.from_json, CompliantResidualPolicy)
 
 
 def versions() -> dict[str, str]:

@@ -16,15 +16,8 @@ import numpy as np
 import torch
 
 from crdagger import geometry
-from crdagger.policies.checkpoint import (
-    CheckpointError,
-    load_policy,
-    read_checkpoint,
-    register_model_kind,
-)
-from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
-
-register_model_kind("residual", ResidualConfig.from_json, CompliantResidualPolicy)
+from crdagger.policies.checkpoint import CheckpointError, load_policy, read_checkpoint
+from crdagger.policies.residual import CompliantResidualPolicy
 
 
 @dataclass(frozen=True)
