@@ -151,7 +151,7 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     per = res.per_seed
     assert (per.groupby("arm")["n"].first() == 1).all()
 
-    # the post-hoc analysis of docs/training.md reads this study's evaluation stores
+    # the post-hoc analyses of docs/training.md read this study's stores and models
     lines = analysis_script("residual_on_axis.py", res.directory)
     assert [line.split()[0] for line in lines] == [
         "compliant-residual-s0",
@@ -159,6 +159,9 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
         "compliant-residual",
         "residual",
     ]
+    lines = analysis_script("force_sensitivity.py", res.directory)
+    assert lines and all(line.startswith("compliant-residual-s0") for line in lines)
+    assert all("moved by zeroing the force" in line for line in lines)
 
 
 def test_batch_size_one_batch_vs_small_batches(home):

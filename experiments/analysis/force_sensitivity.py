@@ -1,0 +1,63 @@
+"""Does a compliant residual use its force input? (docs/training.md, session 3)
+
+    python experiments/analysis/force_sensitivity.py data/ablations/update-method-<task>-<utc>
+
+For every ``compliant-residual-s*`` model of the study, on up to 4000 of its training samples
+(the study's labelled store, the model's own frozen base): how far its translation output moves
+when the force window is zeroed or shuffled across samples, beside the output and label sizes,
+split by whether the tool touches anything (last wrench sample over 1 N).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+from crdagger.data.store import EpisodeStore
+from crdagger.policies.base import BasePolicy
+from crdagger.policies.checkpoint import load_policy, read_checkpoint
+from crdagger.training.residual_data import ResidualDataConfig, build_residual_data
+
+CONTACT_N = 1.0
+TRANSLATION, WRENCH = slice(0, 3), slice(9, 12)
+
+
+def _mm(x: torch.Tensor) -> float:
+    return float(x.mean()) * 1e3
+
+
+def main(study_dir: str) -> None:
+    study = Path(study_dir)
+    (labels,) = sorted((study / "stores").glob("labels-*.zarr"))[:1]
+    store = EpisodeStore.open(labels)
+    for model_dir in sorted((study / "models").glob("compliant-residual-s*")):
+        info = read_checkpoint(model_dir)
+        base = BasePolicy.load(info.raw["base_checkpoint"], expect_task=store.task)
+        data = build_residual_data([store], base, ResidualDataConfig(use_force=True), store.task)
+        idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[:4000]
+        E, P, W, A = data.embedding[idx], data.poses[idx], data.wrench[idx], data.actions[idx]
+        model = load_policy(model_dir)
+        y = model.predict(E, P, W)
+        zeroed = model.predict(E, P, torch.zeros_like(W))
+        shuffled = model.predict(E, P, W[torch.randperm(len(W), generator=torch.Generator().manual_seed(1))])
+        moved = lambda other: (y[..., TRANSLATION] - other[..., TRANSLATION]).norm(dim=-1).mean(-1)  # noqa: E731
+        contact = W[:, -1, :3].norm(dim=-1) > CONTACT_N
+        for name, m in (("in contact", contact), ("in the air", ~contact)):
+            if not m.any():
+                continue
+            print(
+                f"{model_dir.name:22s} {name:10s} n={int(m.sum()):4d} | translation out "
+                f"{_mm(y[m][..., TRANSLATION].norm(dim=-1)):.2f} mm (label "
+                f"{_mm(A[m][..., TRANSLATION].norm(dim=-1)):.2f}), moved by zeroing the force "
+                f"{_mm(moved(zeroed)[m]):.2f} mm, by shuffling it {_mm(moved(shuffled)[m]):.2f} mm "
+                f"| target wrench {float(y[m][..., WRENCH].norm(dim=-1).mean()):.2f} N (label "
+                f"{float(A[m][..., WRENCH].norm(dim=-1).mean()):.2f})"
+            )
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    main(sys.argv[1])
