@@ -28,6 +28,11 @@ def _mm(x: torch.Tensor) -> float:
     return float(x.mean()) * 1e3
 
 
+def _moved(y: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """Per sample: mean over the horizon of the translation difference [m]."""
+    return (y[..., TRANSLATION] - other[..., TRANSLATION]).norm(dim=-1).mean(-1)
+
+
 def main(study_dir: str) -> None:
     study = Path(study_dir)
     (labels,) = sorted((study / "stores").glob("labels-*.zarr"))[:1]
@@ -42,7 +47,7 @@ def main(study_dir: str) -> None:
         y = model.predict(E, P, W)
         zeroed = model.predict(E, P, torch.zeros_like(W))
         shuffled = model.predict(E, P, W[torch.randperm(len(W), generator=torch.Generator().manual_seed(1))])
-        moved = lambda other: (y[..., TRANSLATION] - other[..., TRANSLATION]).norm(dim=-1).mean(-1)  # noqa: E731
+        by_zero, by_shuffle = (_moved(y, other) for other in (zeroed, shuffled))
         contact = W[:, -1, :3].norm(dim=-1) > CONTACT_N
         for name, m in (("in contact", contact), ("in the air", ~contact)):
             if not m.any():
@@ -51,7 +56,7 @@ def main(study_dir: str) -> None:
                 f"{model_dir.name:22s} {name:10s} n={int(m.sum()):4d} | translation out "
                 f"{_mm(y[m][..., TRANSLATION].norm(dim=-1)):.2f} mm (label "
                 f"{_mm(A[m][..., TRANSLATION].norm(dim=-1)):.2f}), moved by zeroing the force "
-                f"{_mm(moved(zeroed)[m]):.2f} mm, by shuffling it {_mm(moved(shuffled)[m]):.2f} mm "
+                f"{_mm(by_zero[m]):.2f} mm, by shuffling it {_mm(by_shuffle[m]):.2f} mm "
                 f"| target wrench {float(y[m][..., WRENCH].norm(dim=-1).mean()):.2f} N (label "
                 f"{float(A[m][..., WRENCH].norm(dim=-1).mean()):.2f})"
             )
