@@ -37,12 +37,15 @@ def main(study_dir: str) -> None:
     study = Path(study_dir)
     (labels,) = sorted((study / "stores").glob("labels-*.zarr"))[:1]
     store = EpisodeStore.open(labels)
+    samples: dict[str, tuple[torch.Tensor, ...]] = {}  # per base checkpoint: built once
     for model_dir in sorted((study / "models").glob("compliant-residual-s*")):
-        info = read_checkpoint(model_dir)
-        base = BasePolicy.load(info.raw["base_checkpoint"], expect_task=store.task)
-        data = build_residual_data([store], base, ResidualDataConfig(use_force=True), store.task)
-        idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[:4000]
-        E, P, W, A = data.embedding[idx], data.poses[idx], data.wrench[idx], data.actions[idx]
+        base_dir = read_checkpoint(model_dir).raw["base_checkpoint"]
+        if base_dir not in samples:
+            base = BasePolicy.load(base_dir, expect_task=store.task)
+            data = build_residual_data([store], base, ResidualDataConfig(use_force=True), store.task)
+            idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[:4000]
+            samples[base_dir] = (data.embedding[idx], data.poses[idx], data.wrench[idx], data.actions[idx])
+        E, P, W, A = samples[base_dir]
         model = load_policy(model_dir)
         y = model.predict(E, P, W)
         zeroed = model.predict(E, P, torch.zeros_like(W))
