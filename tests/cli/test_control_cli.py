@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
@@ -11,7 +12,22 @@ runner = CliRunner()
 
 def test_step_response_json_and_png(tmp_path):
     out = tmp_path / "step.png"
-    r = runner.invoke(app, ["control", "step-response", "--axis", "y", "--force", "4", "--duration", "0.8", "--out", str(out), "--json"])
+    r = runner.invoke(
+        app,
+        [
+            "control",
+            "step-response",
+            "--axis",
+            "y",
+            "--force",
+            "4",
+            "--duration",
+            "0.8",
+            "--out",
+            str(out),
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["summary"]["expected_deflection"] == 0.004
@@ -21,15 +37,35 @@ def test_step_response_json_and_png(tmp_path):
 
 
 def test_step_response_gain_override_and_table(tmp_path):
-    r = runner.invoke(app, ["control", "step-response", "--stiffness", "500", "--stiffness", "70", "--law", "eq1", "--duration", "1.0", "--out", str(tmp_path / "s.png")])
+    r = runner.invoke(
+        app,
+        [
+            "control",
+            "step-response",
+            "--stiffness",
+            "500",
+            "--stiffness",
+            "70",
+            "--law",
+            "eq1",
+            "--duration",
+            "1.0",
+            "--out",
+            str(tmp_path / "s.png"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "steady state" in r.output and "10" in r.output  # 5 N / 500 N/m = 10 mm
 
 
 def test_tracking_error_json(tmp_path):
-    r = runner.invoke(app, ["control", "tracking-error", "--out", str(tmp_path / "t.png"), "--json"])
+    r = runner.invoke(
+        app, ["control", "tracking-error", "--out", str(tmp_path / "t.png"), "--json"]
+    )
     assert r.exit_code == 0, r.output
-    rows = {(x["law"], x["lookahead_s"] > 0): x["max_error_mm"] for x in json.loads(r.stdout)["rows"]}
+    rows = {
+        (x["law"], x["lookahead_s"] > 0): x["max_error_mm"] for x in json.loads(r.stdout)["rows"]
+    }
     assert rows[("eq2", True)] < rows[("eq1", False)]
 
 
@@ -38,13 +74,19 @@ def test_bad_inputs_give_clear_errors(tmp_path):
         (["control", "step-response", "--axis", "w"], "unknown axis"),
         (["control", "step-response", "--law", "eq9"], "unknown law"),
         (["control", "step-response", "--damping", "0", "--damping", "5"], "damping must be > 0"),
-        (["control", "step-response", "--stiffness", "-5", "--stiffness", "70"], "stiffness must be >= 0"),
+        (
+            ["control", "step-response", "--stiffness", "-5", "--stiffness", "70"],
+            "stiffness must be >= 0",
+        ),
         (["control", "tracking-error", "--latency-ms", "-3"], "latency_s"),
-        (["control", "step-response", "--out", "/proc/nope/x.png", "--duration", "0.1"], "cannot write"),
+        (
+            ["control", "step-response", "--out", "/proc/nope/x.png", "--duration", "0.1"],
+            "cannot write",
+        ),
     ]:
         r = runner.invoke(app, args)
         assert r.exit_code != 0, args
-        assert msg in r.output, (args, r.output)
+        assert msg in plain(r.output), (args, r.output)
         assert "Traceback" not in r.output
 
 
@@ -65,7 +107,9 @@ def test_help_imports_no_heavy_packages():
         "heavy = [m for m in ('torch', 'mujoco', 'mlflow', 'zarr', 'matplotlib') if m in sys.modules]\n"
         "print(heavy, time.perf_counter() - t)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     heavy, _seconds = out.rsplit(" ", 1)
     # The speed itself (~0.3 s here) follows from importing none of these; timing it in a test
     # would flake on a loaded machine.

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import typer
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli import data as data_cli
@@ -29,7 +30,7 @@ def _ok(result):
 def _bad(result, code, *needles):
     assert result.exit_code == code, result.output
     assert "Traceback" not in result.output
-    flat = " ".join(result.output.split())  # rich wraps long messages at the terminal width
+    flat = plain(result.output)
     for n in needles:
         assert n in flat, result.output
     return result
@@ -150,7 +151,7 @@ def test_export(make_store, tmp_path):
 def test_decompose(make_store, decompose_app, tmp_path):
     store = make_store(1, latency_s=0.1, offset_m=(0.003, 0, 0), orientation_rotvec=(0, 0, 0))
     res = _ok(runner.invoke(decompose_app, [str(store.path), "--lookahead-ms", "0"]))
-    flat = " ".join(res.output.split())
+    flat = plain(res.output)
     assert "warning:" in flat and "tracking error 5.0 mm before the correction at 0.80 s" in flat
     res = _ok(runner.invoke(decompose_app, [str(store.path), "--lookahead-ms", "auto", "--json"]))
     report = json.loads(res.stdout)

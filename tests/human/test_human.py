@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
@@ -16,7 +17,9 @@ def gear():
 
 
 def _degraded(task, case):
-    return task.expert(case, np.random.default_rng(case.seed + 1), source="observed", use_force=False)
+    return task.expert(
+        case, np.random.default_rng(case.seed + 1), source="observed", use_force=False
+    )
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +63,9 @@ def test_button_segments_line_up_with_the_recorded_force(corrected):
     assert f[held].mean() > 1.0
 
 
-def test_correction_contact_analysis_reads_the_recorded_correction(corrected, tmp_path, analysis_script):
+def test_correction_contact_analysis_reads_the_recorded_correction(
+    corrected, tmp_path, analysis_script
+):
     from crdagger.data.store import EpisodeStore
 
     rec, human, _ = corrected
@@ -96,7 +101,11 @@ def test_reaction_delay_before_the_press(gear):
 def test_same_seed_gives_identical_collections(gear):
     def once():
         got = []
-        collect(gear, CollectConfig(mode="delta", policy="degraded-expert", episodes=2, seed=4), on_episode=lambda i, r: got.append(r))
+        collect(
+            gear,
+            CollectConfig(mode="delta", policy="degraded-expert", episodes=2, seed=4),
+            on_episode=lambda i, r: got.append(r),
+        )
         return got
 
     a, b = once(), once()
@@ -106,7 +115,9 @@ def test_same_seed_gives_identical_collections(gear):
                 np.testing.assert_array_equal(ra.streams[s][k], rb.streams[s][k])
         assert ra.meta["corrections"] == rb.meta["corrections"]
         # corrections are collected where the policy is deployed (the elevated test board)
-        assert ra.meta["case"]["split"] == "deploy" and ra.meta["case"]["elevation_m"] == pytest.approx(0.03)
+        assert ra.meta["case"]["split"] == "deploy" and ra.meta["case"][
+            "elevation_m"
+        ] == pytest.approx(0.03)
 
 
 def test_demos_come_from_training_cases_and_everything_else_from_deployment():
@@ -120,7 +131,11 @@ def test_demos_come_from_training_cases_and_everything_else_from_deployment():
 
 def test_whole_episode_mode_holds_the_button_throughout(gear):
     got = []
-    collect(gear, CollectConfig(mode="delta", policy="degraded-expert", episodes=1, seed=2, whole_episode=1), on_episode=lambda i, r: got.append(r))
+    collect(
+        gear,
+        CollectConfig(mode="delta", policy="degraded-expert", episodes=1, seed=2, whole_episode=1),
+        on_episode=lambda i, r: got.append(r),
+    )
     rec = got[0]
     assert rec.meta["mode"] == "whole-episode" and rec.meta["whole_episode_correction"]
     assert list(rec.streams["buttons"]["state"]) == [1] and rec.streams["buttons"]["t"][0] == 0.0
@@ -138,14 +153,36 @@ def test_takeover_zeroes_stiffness_while_held(gear):
     assert rec.meta["fault"] is None
 
 
-@pytest.mark.parametrize("args, msg", [
-    (["collect", "--mode", "teleport", "--task", "gear-insert"], "unknown mode"),
-    (["collect", "--episodes", "0", "--task", "gear-insert", "--policy", "degraded-expert"], "--episodes must be >= 1"),
-    (["collect", "--task", "gear-insert", "--policy", "/nonexistent/ckpt"], "neither"),
-    (["collect", "--task", "nope"], "unknown task"),
-    (["collect", "--task", "gear-insert", "--mode", "none", "--policy", "degraded-expert", "--whole-episode", "1"], "delta-mode"),
-    (["collect", "--task", "gear-insert", "--policy", "degraded-expert", "--cases", "eval"], "valid: train, deploy, test"),
-])
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["collect", "--mode", "teleport", "--task", "gear-insert"], "unknown mode"),
+        (
+            ["collect", "--episodes", "0", "--task", "gear-insert", "--policy", "degraded-expert"],
+            "--episodes must be >= 1",
+        ),
+        (["collect", "--task", "gear-insert", "--policy", "/nonexistent/ckpt"], "neither"),
+        (["collect", "--task", "nope"], "unknown task"),
+        (
+            [
+                "collect",
+                "--task",
+                "gear-insert",
+                "--mode",
+                "none",
+                "--policy",
+                "degraded-expert",
+                "--whole-episode",
+                "1",
+            ],
+            "delta-mode",
+        ),
+        (
+            ["collect", "--task", "gear-insert", "--policy", "degraded-expert", "--cases", "eval"],
+            "valid: train, deploy, test",
+        ),
+    ],
+)
 def test_collect_bad_input(tmp_path, monkeypatch, args, msg):
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
     r = CliRunner().invoke(app, [*args, "--no-track"])
@@ -157,4 +194,4 @@ def test_bare_collect_names_the_missing_step(tmp_path, monkeypatch):
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
     r = CliRunner().invoke(app, ["collect", "--no-track"])
     assert r.exit_code == 2
-    assert "crdagger train --method base --task gear-insert" in r.output
+    assert "crdagger train --method base --task gear-insert" in plain(r.output)

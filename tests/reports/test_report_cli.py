@@ -14,6 +14,7 @@ from _report_data import (
     write_store,
     ws_store,
 )
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
@@ -30,7 +31,7 @@ def _ok(args):
 def _err(args, *needles, code=2):
     r = runner.invoke(app, ["report", *args])
     assert r.exit_code == code, r.output
-    text = " ".join(r.output.split())  # rich wraps long messages
+    text = plain(r.output)
     for n in needles:
         assert n in text, (n, r.output)
     assert "Traceback" not in r.output

@@ -1,6 +1,7 @@
 import json
 
 import pytest
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
@@ -35,7 +36,7 @@ def test_tasks_list_json():
 def test_clear_errors(tmp_path, args, message):
     r = runner.invoke(app, [a.format(tmp=tmp_path) for a in args])
     assert r.exit_code == 2
-    assert message in r.output.replace("\n", "")
+    assert message in plain(r.output)
 
 
 def test_show_collect_replay(tmp_path):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.studies.ablate import StudyContext, plan_jobs, study_variants
@@ -213,7 +214,7 @@ def test_cli_reports_a_bad_spec_and_a_missing_ray_clearly(tmp_path, monkeypatch)
     from crdagger.cli.main import app
 
     def out(r):  # rich wraps long lines
-        return " ".join(r.output.split())
+        return plain(r.output)
 
     p = tmp_path / "bad.toml"
     p.write_text('study = "sampling"\n[sizes]\nepisodez = 3\n')
@@ -229,7 +230,7 @@ def test_cli_reports_a_bad_spec_and_a_missing_ray_clearly(tmp_path, monkeypatch)
 
 
 def test_retrain_trains_from_scratch_at_the_base_learning_rate():
-    from crdagger.studies.ablate import _fit
+    from crdagger.studies.ablate.jobs import _fit
     from crdagger.studies.pipeline import PipelineConfig
     from crdagger.training.fit import FitConfig
 

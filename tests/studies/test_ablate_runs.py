@@ -10,6 +10,7 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+from textutil import plain
 
 from crdagger.studies.ablate import run_ablation
 from crdagger.studies.specs import AblationConfig
@@ -101,12 +102,12 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     wrong = CliRunner().invoke(
         app, ["report", "ablation", "tracking", "--study-dir", str(res.directory), "--no-track"]
     )
-    assert wrong.exit_code != 0 and "is a sampling ablation, not tracking" in wrong.output
+    assert wrong.exit_code != 0 and "is a sampling ablation, not tracking" in plain(wrong.output)
     d = str(res.directory)
     twice = CliRunner().invoke(
         app, ["report", "ablation", "sampling", "--study-dir", d, "--study-dir", d, "--no-track"]
     )  # pooling runs is for runs of other seeds: the same seed twice is refused
-    assert twice.exit_code != 0 and "pool runs that hold different seeds" in twice.output
+    assert twice.exit_code != 0 and "pool runs that hold different seeds" in plain(twice.output)
 
     again = run_ablation(tiny("sampling", workers=2), get_tracker(), resume=True)
     assert again.ran == [] and set(again.reused) == expected

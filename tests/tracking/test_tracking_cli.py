@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
@@ -28,7 +29,7 @@ def _err(args: list[str], *needles: str):
     r = runner.invoke(app, args)
     assert r.exit_code != 0, r.output
     for n in needles:
-        assert n in r.output, (n, r.output)
+        assert n in plain(r.output), (n, r.output)
     assert "Traceback" not in r.output
     return r
 
