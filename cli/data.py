@@ -92,12 +92,11 @@ def validate_cmd(
     ] = False,
     json: Json = False,
 ) -> None:
-    """Check schema version, required streams, shapes, chunks, timestamps, finite values.
+    """Check schema version, required streams, shapes, chunks and their checksums, timestamps,
+    finite values.
 
     Exit code 0 when the store is sound, 1 when there are problems (each named).
     """
-    from rich.table import Table
-
     from crdagger.data.validate import validate_store
 
     report = validate_store(store, deep=not quick)
@@ -109,17 +108,15 @@ def validate_cmd(
         if report.ok:
             console.print(f"[green]ok[/] {report.path}: {report.episodes} episodes")
         else:
-            table = Table(title=f"{len(report.problems)} problem(s) in {report.path}")
-            for col in ("episode", "stream", "field", "problem"):
-                table.add_column(col)
+            # One line per problem ("episode 3 stream 'robot' field 't': ..."): a table would
+            # squeeze the message into a narrow column at 80 columns.
+            err_console.print(
+                f"{len(report.problems)} problem(s) in {report.path}:",
+                markup=False,
+                highlight=False,
+            )
             for p in report.problems:
-                table.add_row(
-                    "-" if p.episode is None else str(p.episode),
-                    p.stream or "-",
-                    p.field or "-",
-                    p.message,
-                )
-            err_console.print(table)
+                err_console.print(f"  {p}", markup=False, highlight=False)
     if not report.ok:
         raise typer.Exit(1)
 

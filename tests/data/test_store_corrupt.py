@@ -52,7 +52,8 @@ def test_truncated_chunk(make_store, digest):
     chunk.write_bytes(chunk.read_bytes()[:5])
     before = digest(store.path)
     with pytest.raises(
-        EpisodeCorruptError, match="episode 2 stream 'buttons' field 't': chunk data is unreadable"
+        EpisodeCorruptError,
+        match="episode 2 stream 'buttons' field 't': chunk checksum mismatch: .*truncated",
     ):
         EpisodeStore.open(store.path).read(2, "buttons")
     report = _check_others_and_untouched(store.path, 2, digest, before)
@@ -102,7 +103,7 @@ def test_wrong_schema_version(make_store, digest):
     f.write_text(json.dumps(doc))
     before = digest(store.path)
     with pytest.raises(
-        SchemaVersionError, match="schema version 99; this crdagger reads version 1"
+        SchemaVersionError, match="schema version 99; this crdagger reads versions 1, 2"
     ):
         EpisodeStore.open(store.path)
     report = validate_store(store.path)

@@ -44,6 +44,8 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation, Slerp
 
 from crdagger import __version__, geometry
+from crdagger.data.episode import bad_quaternion_row
+from crdagger.data.errors import EpisodeCorruptError
 
 __all__ = [
     "DecomposeConfig",
@@ -349,6 +351,7 @@ def estimate_store_lookahead_s(
     for i in ids:
         r = store.read(i, "robot", ["t", "pose_meas", "pose_ref"])
         b = store.read(i, "buttons")
+        _check_quaternions(i, r, None)
         mask = correction_mask(r["t"], b["t"], b["state"]) | bool(
             store.meta(i).whole_episode_correction
         )
@@ -388,6 +391,27 @@ class DecomposeReport:
         return d
 
 
+def _check_quaternions(
+    i: int, robot: dict[str, np.ndarray], base: dict[str, np.ndarray] | None
+) -> None:
+    # A zero or garbled quaternion decodes fine but is no rotation: name where it is rather
+    # than fail inside scipy with no episode.
+    fields = [("robot", f, robot[f]) for f in ("pose_meas", "pose_ref")]
+    if base is not None:
+        fields.append(("base_commands", "poses", base["poses"]))
+    for stream, f, x in fields:
+        bad = bad_quaternion_row(x)
+        if bad is not None:
+            row, norm = bad
+            raise EpisodeCorruptError(
+                f"quaternion at row {row} has norm {norm:.3g}, not 1 (corrupt pose data); run "
+                "`crdagger data validate` and drop or re-collect this episode",
+                i,
+                stream,
+                f,
+            )
+
+
 def decompose_store(
     path: str | os.PathLike[str],
     cfg: DecomposeConfig,
@@ -423,15 +447,20 @@ def decompose_store(
                 robot = store.read(i, "robot", ["t", "pose_meas", "pose_ref", "wrench_contact"])
                 buttons = store.read(i, "buttons")
                 base = store.read(i, "base_commands") if cfg.reference == "base_commands" else None
-                labels = decompose_episode(
-                    i,
-                    robot,
-                    buttons,
-                    cfg,
-                    correction_mode=meta.correction_mode,
-                    whole_episode_correction=bool(meta.whole_episode_correction),
-                    base_commands=base,
-                )
+                _check_quaternions(i, robot, base)
+                try:
+                    labels = decompose_episode(
+                        i,
+                        robot,
+                        buttons,
+                        cfg,
+                        correction_mode=meta.correction_mode,
+                        whole_episode_correction=bool(meta.whole_episode_correction),
+                        base_commands=base,
+                    )
+                except ValueError as e:
+                    msg = str(e)
+                    raise EpisodeCorruptError(msg.removeprefix(f"episode {i}: "), i) from None
                 run.write(i, labels.arrays, labels.attrs)
                 a = labels.arrays
                 report.episodes += 1

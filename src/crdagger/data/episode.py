@@ -15,7 +15,24 @@ import numpy as np
 
 from crdagger.data.schema import STREAMS, EpisodeMeta, StreamSpec
 
-__all__ = ["Episode", "check_block", "empty_block", "stream_spec"]
+__all__ = ["Episode", "bad_quaternion_row", "check_block", "empty_block", "stream_spec"]
+
+# How far from 1 a stored pose7 quaternion's norm may be. Quaternions written from rotation
+# matrices are unit to ~1e-15; a real driver's float32 ones to ~1e-7. Anything further off was
+# not written as a rotation (corruption, or a bug upstream).
+QUATERNION_NORM_TOL = 1e-3
+
+
+def bad_quaternion_row(pose7: np.ndarray) -> tuple[int, float] | None:
+    """``(row, norm)`` of the first non-unit quaternion in ``pose7`` ``(n, ..., 7)``, or None."""
+    if len(pose7) == 0:
+        return None
+    norm = np.linalg.norm(np.asarray(pose7)[..., 3:], axis=-1).reshape(len(pose7), -1)
+    bad = ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL).all(axis=1)
+    if not bad.any():
+        return None
+    k = int(np.argmax(bad))
+    return k, float(norm[k][np.argmax(~(np.abs(norm[k] - 1.0) <= QUATERNION_NORM_TOL))])
 
 
 def stream_spec(name: str) -> StreamSpec:

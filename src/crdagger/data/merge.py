@@ -31,8 +31,8 @@ def merge_stores(
 ) -> EpisodeStore:
     """Write every episode of ``inputs`` into a new store at ``out`` and return it.
 
-    Refuses: an existing ``out``; an input given twice; a damaged input (structural validation:
-    metadata, row counts, chunk files); inputs of different tasks unless ``allow_mixed_tasks``
+    Refuses: an existing ``out``; an input given twice; a damaged input (full validation:
+    metadata, row counts, every chunk decoded and its checksum verified); inputs of different tasks unless ``allow_mixed_tasks``
     (the merged store's task is then ``"mixed"``, with the list in root attr ``tasks``);
     different ``obs`` widths.
     """
@@ -48,7 +48,9 @@ def merge_stores(
         raise StoreError("an input store is given twice")
     stores = [EpisodeStore.open(p) for p in inputs]
     for s in stores:
-        report = validate_store(s.path, deep=False)
+        # Deep: decode every chunk (verifying its checksum), since a truncated or altered chunk
+        # file exists and would otherwise be copied byte for byte into the merged store.
+        report = validate_store(s.path, deep=True)
         if not report.ok:
             listed = "; ".join(str(p) for p in report.problems[:5])
             raise StoreError(

@@ -12,6 +12,16 @@ rates; nothing is resampled on write. Frames (DESIGN.md §4):
 
 Bump :data:`SCHEMA_VERSION` whenever a stored name, dtype or meaning changes; readers refuse a
 store whose version they do not know rather than misread it.
+
+Versions:
+
+- 1: the first layout.
+- 2: every array is written with a CRC32C codec after compression (zarr v3 ``crc32c``), so a
+  reader detects a changed or truncated chunk instead of decoding it to wrong numbers; episodes
+  carry ``EpisodeMeta.fault`` (a sensor or controller fault during collection; training skips
+  them by default). Version-1 stores are read as before (no checksums to verify, faults taken
+  from the controller fault recorded in ``extra["fault"]``); episodes appended to one by this
+  code are checksummed, and the root keeps version 1 (its older episodes still have none).
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ __all__ = [
     "EPISODE_META_KEY",
     "LABEL_SPEC",
     "LABEL_STREAM",
+    "READABLE_SCHEMA_VERSIONS",
     "SCHEMA_VERSION",
     "STREAMS",
     "CorrectionMode",
@@ -38,8 +49,11 @@ __all__ = [
     "schema_description",
 ]
 
-SCHEMA_VERSION = 1
-"""On-disk layout version, stored as root attribute ``crdagger_schema_version``."""
+SCHEMA_VERSION = 2
+"""On-disk layout version of new stores, stored as root attribute ``crdagger_schema_version``."""
+
+READABLE_SCHEMA_VERSIONS = (1, 2)
+"""Versions this code reads (and appends to)."""
 
 EPISODE_META_KEY = "meta"
 """Attribute of an episode group holding its :class:`EpisodeMeta` as JSON."""

@@ -17,6 +17,11 @@ disagree with the data. A killed writer leaves only a directory in ``_staging/``
 never look at and the next writer deletes. Label runs are switched by rewriting one small
 ``zarr.json`` (zarr's LocalStore writes it to a temporary file and renames it over the old one).
 
+Why corruption is detected: every array (schema 2) is written with a CRC32C codec after the
+compressor, so each chunk file ends in a checksum of its bytes that zarr verifies on decode. A
+flipped bit or a truncated file fails the read (``EpisodeCorruptError`` naming the episode,
+stream and field) instead of decompressing to plausible wrong numbers, which zstd alone does.
+
 One writer at a time is enforced with ``fcntl.flock`` on ``_staging/writer.lock``; the kernel
 drops the lock when the writer dies, so a SIGKILL never leaves a store locked.
 """
@@ -38,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from crdagger.data.episode import Episode, check_block, stream_spec
@@ -54,6 +60,7 @@ from crdagger.data.schema import (
     EPISODE_META_KEY,
     LABEL_SPEC,
     LABEL_STREAM,
+    READABLE_SCHEMA_VERSIONS,
     SCHEMA_VERSION,
     STREAMS,
     EpisodeMeta,
@@ -72,6 +79,7 @@ __all__ = [
     "EpisodeWriter",
     "append_episode",
     "episode_name",
+    "has_checksums",
 ]
 
 FORMAT_NAME = "crdagger-episode-store"
@@ -79,6 +87,10 @@ EPISODES_DIR, LABELS_DIR, STAGING_DIR = "episodes", "labels", "_staging"
 LOCK_FILE = "writer.lock"
 _EPISODE_RE = re.compile(r"^\d{6,}$")
 _ARRAY_CACHE_SIZE = 512
+# Bytes-to-bytes codecs of every array written: zarr's default zstd, then a CRC32C of the
+# compressed bytes (verified on every read). Schema-1 stores were written with zarr's default.
+_CHUNK_CODECS: Any = (ZstdCodec(level=0), Crc32cCodec())
+_LEGACY_CHUNK_CODECS: Any = "auto"
 
 
 def episode_name(i: int) -> str:
@@ -115,6 +127,7 @@ def _write_array(
         data=data,
         chunks=(rows, *data.shape[1:]),
         fill_value=_fill_value(data.dtype),
+        compressors=_CHUNK_CODECS,
         # Write all-fill chunks too, so "chunk file missing" always means "data lost".
         config={"write_empty_chunks": True},
     )
@@ -247,10 +260,11 @@ class EpisodeStore:
                 f"(root attribute format={attrs.get('format')!r})"
             )
         version = attrs.get("crdagger_schema_version")
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_SCHEMA_VERSIONS:
+            readable = ", ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
             raise SchemaVersionError(
-                f"store {self.path} has schema version {version!r}; this crdagger reads version "
-                f"{SCHEMA_VERSION} (convert the store or use a matching crdagger)"
+                f"store {self.path} has schema version {version!r}; this crdagger reads versions "
+                f"{readable} (convert the store or use a matching crdagger)"
             )
         if not (self.path / EPISODES_DIR).is_dir():
             raise NotAStoreError(f"{self.path} has no episodes/ group")
@@ -327,7 +341,12 @@ class EpisodeStore:
         import hashlib
 
         h = hashlib.sha256()
-        h.update(json.dumps({k: self._attrs.get(k) for k in ("task", "created_utc", "obs_width")}, sort_keys=True).encode())
+        h.update(
+            json.dumps(
+                {k: self._attrs.get(k) for k in ("task", "created_utc", "obs_width")},
+                sort_keys=True,
+            ).encode()
+        )
         for i in self.episode_ids if episodes is None else episodes:
             h.update(str(i).encode())
             f = self.episode_dir(i) / "zarr.json"
@@ -486,7 +505,7 @@ class EpisodeStore:
             try:
                 out[f] = np.asarray(arr[sl])
             except Exception as e:  # a truncated/garbled chunk fails to decode
-                raise EpisodeCorruptError(f"chunk data is unreadable ({e})", i, stream, f) from None
+                raise EpisodeCorruptError(_decode_failure(e), i, stream, f) from None
         return out
 
     @staticmethod
@@ -945,6 +964,20 @@ class LabelRunWriter:
                 shutil.rmtree(e.path, ignore_errors=True)
         w.store.refresh()
         return self.run_id
+
+
+def _decode_failure(e: Exception) -> str:
+    if "checksum" in str(e).lower():
+        return (
+            "chunk checksum mismatch: the chunk file was truncated or its bytes changed after "
+            "it was written (disk or copy error, or an edit); re-collect or drop this episode"
+        )
+    return f"chunk data is unreadable ({e})"
+
+
+def has_checksums(arr: zarr.Array) -> bool:
+    """Whether the chunks of ``arr`` carry a CRC32C (schema 2; schema-1 arrays do not)."""
+    return any(isinstance(c, Crc32cCodec) for c in arr.metadata.codecs)
 
 
 def _fsync_dir(path: Path) -> None:

@@ -1,6 +1,7 @@
 """Check a store end to end without changing it: schema version, required streams, array
-shapes and dtypes against the schema, chunk files present, timestamps monotonic, values finite,
-labels consistent with their episodes. Every problem names its episode, stream and field."""
+shapes and dtypes against the schema, chunk files present, chunk checksums (schema 2),
+timestamps monotonic, values finite, quaternions unit, labels consistent with their episodes.
+Every problem names its episode, stream and field."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from crdagger.data.episode import stream_spec
+from crdagger.data.episode import bad_quaternion_row, stream_spec
 from crdagger.data.errors import EpisodeCorruptError, StoreError
 from crdagger.data.schema import LABEL_SPEC, LABEL_STREAM, STREAMS, StreamSpec
 from crdagger.data.store import (
@@ -21,6 +22,7 @@ from crdagger.data.store import (
     STAGING_DIR,
     EpisodeStore,
     episode_name,
+    has_checksums,
 )
 
 __all__ = ["Problem", "ValidationReport", "validate_store"]
@@ -145,13 +147,21 @@ def _check_stream(
         if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
             k = int(np.argmax(~np.isfinite(x).reshape(len(x), -1).all(axis=1)))
             out.append(Problem(f"non-finite value at row {k}", i, name, f))
+        elif name != LABEL_STREAM and x.shape[-1:] == (7,) and f.startswith("pose"):
+            bad = bad_quaternion_row(x)
+            if bad is not None:
+                out.append(Problem(f"quaternion at row {bad[0]} has norm {bad[1]:.3g}", i, name, f))
+
+
+def _some(ids: list[int], k: int = 10) -> str:
+    return f"{ids[:k]}{' ...' if len(ids) > k else ''}"
 
 
 def validate_store(path: str | os.PathLike[str], deep: bool = True) -> ValidationReport:
     """Validate the store at ``path``; never raises for a bad store, never writes.
 
     ``deep`` decodes every chunk (timestamps, finite values); without it only metadata, row
-    counts and chunk files are checked (fast; what ``merge`` uses).
+    counts and chunk files are checked (fast, but blind to a chunk whose bytes changed).
     """
     report = ValidationReport(path=str(path))
     try:
@@ -171,12 +181,18 @@ def validate_store(path: str | os.PathLike[str], deep: bool = True) -> Validatio
     for entry in os.scandir(Path(path) / EPISODES_DIR):
         if entry.name != "zarr.json" and not entry.name.isdigit():
             report.notes.append(f"unexpected entry {EPISODES_DIR}/{entry.name} (ignored)")
+    unchecked: list[int] = []
     for i in store:
         try:
             recorded = store.streams(i)
         except EpisodeCorruptError as e:
             report.problems.append(_problem_from(e))
             continue
+        try:
+            if not has_checksums(store._array(i, "robot", "t")[0]):
+                unchecked.append(i)
+        except StoreError:
+            pass  # reported below with its stream and field
         ep_dir = store.episode_dir(i)
         for name, spec in STREAMS.items():
             if spec.required and name not in recorded:
@@ -194,6 +210,11 @@ def validate_store(path: str | os.PathLike[str], deep: bool = True) -> Validatio
         on_disk = {e.name for e in os.scandir(ep_dir) if e.is_dir()}
         for extra in sorted(on_disk - set(recorded)):
             report.notes.append(f"episode {i}: directory {extra!r} is not a recorded stream")
+    if unchecked:
+        report.notes.append(
+            f"{len(unchecked)} episode(s) have no checksums (written before schema 2), so a "
+            f"changed chunk there can go unnoticed: {_some(unchecked)}"
+        )
     pointer = Path(path) / LABELS_DIR / "zarr.json"
     if pointer.is_file() and not store._read_labels_pointer():
         report.problems.append(
@@ -210,7 +231,7 @@ def validate_store(path: str | os.PathLike[str], deep: bool = True) -> Validatio
         if missing:
             report.notes.append(
                 f"{len(missing)} episode(s) have no labels (added after decomposition): "
-                f"{missing[:10]}{' ...' if len(missing) > 10 else ''}"
+                f"{_some(missing)}"
             )
         for i in labelled:
             if i not in store:
