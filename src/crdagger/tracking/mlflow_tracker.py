@@ -73,6 +73,12 @@ def _default_warn(message: str) -> None:
     log.warning(message)
 
 
+def setup_failure(exc: BaseException) -> str:
+    """Why the store could not be set up, in one line (the type shows for unexpected errors)."""
+    reason = S.describe(exc)
+    return reason if S.is_unavailable(exc) else f"{type(exc).__name__}: {reason}"
+
+
 def _error_text(exc: BaseException) -> str:
     text = str(exc).strip()
     return truncate(f"{type(exc).__name__}: {text}" if text else type(exc).__name__, 5000)
@@ -146,25 +152,31 @@ class MlflowTracker(Tracker):
                 try:
                     self._client_obj = self._make_client()
                 except Exception as e:
-                    if not S.is_unavailable(e):
-                        raise
-                    self._unavailable = S.describe(e)
+                    # Any failure to set the store up (a broken or half-migrated database
+                    # included) becomes "unavailable": the run goes to a pending record rather
+                    # than costing the command its work.
+                    self._unavailable = setup_failure(e)
         if self._unavailable is not None and (strict or self.on_unavailable == "raise"):
             raise TrackingUnavailableError(self._uri, self._unavailable)
         return self._client_obj
 
     def _make_client(self) -> Any:
-        if S.sqlite_path(self._uri) is not None:
+        db = S.sqlite_path(self._uri)
+        if db is not None:
             os.environ.setdefault("MLFLOW_SQLALCHEMYSTORE_POOLCLASS", "NullPool")
         import_mlflow()
         from mlflow import MlflowClient
 
-        client = MlflowClient(tracking_uri=self._uri)
-        client.search_experiments(max_results=1)  # opens (and on first use creates) the store
+        if db is not None:  # imported before the lock: processes wait for setups, not imports
+            import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+
+        with S.setup_lock(db):
+            client = MlflowClient(tracking_uri=self._uri)
+            client.search_experiments(max_results=1)  # opens (and on first use creates) the store
         return client
 
     def _mark_unavailable(self, exc: BaseException) -> str:
-        self._unavailable = S.describe(exc)
+        self._unavailable = setup_failure(exc)
         self._client_obj = None
         return self._unavailable
 
@@ -377,12 +389,12 @@ class MlflowRunHandle(RunHandle):
                 self._run_id = run.info.run_id
                 self._send_params(params)
                 return
-            except Exception as e:
-                if not S.is_unavailable(e):
-                    raise
-                reason = self.tracker._mark_unavailable(e)
+            except Exception as e:  # any setup failure: the command's work must not be lost
                 if self.tracker.on_unavailable == "raise":
-                    raise TrackingUnavailableError(self.tracker.uri, reason) from e
+                    if not S.is_unavailable(e):
+                        raise
+                    raise TrackingUnavailableError(self.tracker.uri, S.describe(e)) from e
+                reason = self.tracker._mark_unavailable(e)
         else:
             reason = self.tracker.unavailable_reason or "the parent run is a pending record"
         self._go_pending(

@@ -7,13 +7,17 @@
   own retries (up to minutes for HTTP, 20 s per call for a locked sqlite file).
 * :func:`is_unavailable`: tells "the store is not there / not writable" (-> pending record)
   from "the call was wrong" (-> raise).
+* :func:`setup_lock`: serialises opening (and so creating) a sqlite store across processes.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from crdagger import workspace
@@ -61,6 +65,27 @@ def store_exists(uri: str) -> bool:
     """False only for a sqlite store whose file does not exist yet (nothing logged)."""
     path = sqlite_path(uri)
     return path is None or (path.exists() and path.stat().st_size > 0)
+
+
+@contextmanager
+def setup_lock(db: Path | None) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``<db>.lock`` (no-op for stores that are not sqlite files).
+
+    MLflow creates a fresh sqlite database's tables and runs its migrations without a lock, so
+    two commands opening a new workspace at once both migrate, and one crashes (``Online
+    migration expected to match one row``, ``table experiments already exists``). The lock is
+    the kernel's: released when the holder exits, even by SIGKILL, so it never goes stale.
+    """
+    if db is None:
+        yield
+        return
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def preflight(uri: str, timeout_s: float = 5.0, write: bool = True) -> str | None:
