@@ -238,3 +238,15 @@ def test_retrain_trains_from_scratch_at_the_base_learning_rate():
     retrain, finetune = _fit(cfg, "retrain", 2), _fit(cfg, "finetune", 2)
     assert (retrain.lr, retrain.epochs, retrain.seed) == (PipelineConfig.base_lr, 7, 2)
     assert (finetune.lr, finetune.epochs) == (FitConfig.lr, 3)  # small steps from the base
+
+
+def test_cli_names_a_spec_file_that_is_not_utf8(tmp_path):
+    from crdagger.cli.main import app
+
+    p = tmp_path / "bad.toml"
+    p.write_bytes('description = "Übung"\nstudy = "sampling"\n'.encode("latin-1"))
+    r = CliRunner().invoke(app, ["ablate", "sampling", "--spec", str(p), "--no-track"])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 2, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
+    assert f"{p}: not valid TOML: byte 15 is not UTF-8 (0xdc)" in out

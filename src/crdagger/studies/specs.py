@@ -62,6 +62,38 @@ STUDIES: tuple[str, ...] = (
 )
 EXECUTORS = ("local", "ray")
 
+# The variants of each study, by name (what a spec's ``variants`` may list; the planners in
+# :mod:`crdagger.studies.ablate.plans` say what each one runs).
+CORRECTION_METHODS = ("delta", "takeover", "offline")
+UPDATE_METHODS = ("compliant-residual", "residual", "retrain", "finetune", "finetune-kl")
+TRACKING_VARIANTS = {
+    "eq1": ("eq1", 0.0),
+    "eq1-lookahead": ("eq1", "auto"),
+    "eq2": ("eq2", 0.0),
+    "eq2-lookahead": ("eq2", "auto"),
+}
+"""tracking: variant -> (control law, labels' look-ahead: 0 ms or estimated from the store)."""
+
+
+def study_variants(study: str, rounds: int = 3) -> tuple[str, ...]:
+    """The variants of ``study`` (``rounds``: multi-batch's number of batches)."""
+    from crdagger.data.samplers import SAMPLER_KINDS
+    from crdagger.policies.residual import HEADS
+
+    return {
+        "sampling": tuple(SAMPLER_KINDS),
+        "decomposition": ("zero-label", "whole-episode"),
+        "update-method": UPDATE_METHODS,
+        "policy-head": tuple(HEADS),
+        "correction-method": CORRECTION_METHODS,
+        "batch-size": ("one-batch", "small-batches"),
+        "multi-batch": tuple(
+            f"{r}-batch" if r == 1 else f"{r}-batches" for r in range(1, rounds + 1)
+        ),
+        "tracking": tuple(TRACKING_VARIANTS),
+        "main-comparison": tuple(f"{c}/{m}" for c in CORRECTION_METHODS for m in UPDATE_METHODS),
+    }[study]
+
 
 class SpecError(ValueError):
     """A spec file or an ablation option is invalid; the message names the key and the fix."""
@@ -166,8 +198,6 @@ class AblationConfig:
         if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
             raise SpecError(f"kl_weight must be >= 0, got {self.kl_weight}")
         if self.variants is not None:
-            from crdagger.studies.ablate import study_variants
-
             valid = study_variants(self.study)
             bad = [v for v in self.variants if v not in valid]
             if bad or not self.variants:
@@ -255,17 +285,34 @@ def parse_spec(doc: dict[str, Any], source: str = "<spec>") -> dict[str, Any]:
     return out
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict; unreadable, non-UTF-8 (TOML is UTF-8 by definition) or invalid
+    TOML raises :class:`SpecError` naming the file."""
+    p = Path(path)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise SpecError(f"spec file {p} does not exist") from None
+    except OSError as e:
+        raise SpecError(f"cannot read spec file {p}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise SpecError(
+            f"{p}: not valid TOML: byte {e.start} is not UTF-8 (0x{e.object[e.start]:02x}); "
+            "save the file as UTF-8"
+        ) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{p}: not valid TOML: {e}") from None
+
+
 def load_spec(path: str | Path, **overrides: Any) -> AblationConfig:
     """Read and validate a spec file; ``overrides`` (the command line's explicit options, None
     values ignored) replace its values."""
     p = Path(path)
     if not p.is_file():
         raise SpecError(f"spec file {p} does not exist")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"{p}: not valid TOML: {e}") from None
-    kw = parse_spec(doc, str(p))
+    kw = parse_spec(read_toml(p), str(p))
     kw.update({k: v for k, v in overrides.items() if v is not None})
     return AblationConfig(**kw, spec_file=str(p))
 

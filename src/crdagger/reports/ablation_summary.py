@@ -1,0 +1,93 @@
+"""The tables of one finished ablation: per arm × seed × stage, and per arm pooled over seeds.
+
+Pure functions over the arms' recorded outcomes (what ``crdagger ablate`` keeps in its
+``state.json`` for every evaluated arm), so the tables can be rebuilt from a study directory
+without rerunning or reopening a store. Each outcome is a mapping with ``arm``, ``seed``,
+``stages`` (stage -> ``[successes, n]``, in the task's stage order), ``eval_store`` and,
+optionally, ``matched`` (the base arm it is compared with; ``None`` for a base arm) and
+``run_id`` (its MLflow child run).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import pandas as pd
+from scipy.stats import binomtest
+
+__all__ = ["PER_SEED_COLUMNS", "per_seed_table", "summary_table"]
+
+PER_SEED_COLUMNS = [
+    "arm",
+    "seed",
+    "stage",
+    "successes",
+    "n",
+    "rate",
+    "matched_base",
+    "run_id",
+    "eval_store",
+]
+
+
+def per_seed_table(outcomes: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
+    """One row per arm × seed × stage (:data:`PER_SEED_COLUMNS`), in the order given."""
+    rows = []
+    for o in outcomes:
+        for stage, (k, n) in o["stages"].items():
+            rows.append(
+                {
+                    "arm": o["arm"],
+                    "seed": o["seed"],
+                    "stage": stage,
+                    "successes": k,
+                    "n": n,
+                    "rate": k / n if n else float("nan"),
+                    "matched_base": o.get("matched"),
+                    "run_id": o.get("run_id"),
+                    "eval_store": o["eval_store"],
+                }
+            )
+    return pd.DataFrame(rows, columns=PER_SEED_COLUMNS)
+
+
+def summary_table(per_seed: pd.DataFrame) -> pd.DataFrame:
+    """One row per arm, pooled over its seeds (empty for an empty ``per_seed``).
+
+    Columns: ``arm``, ``seeds``, ``successes``, ``n``, ``rate`` (final stage), ``ci_low``,
+    ``ci_high`` (Wilson 95%), ``seed_mean``, ``seed_std``, ``matched_base``, ``rate:<stage>``
+    for every stage, ``base_rate`` (the matched base arm's rate) and ``vs_base`` (the
+    difference; NaN for a base arm).
+    """
+    if per_seed.empty:
+        return pd.DataFrame()
+    stages = list(dict.fromkeys(per_seed["stage"]))
+    final = per_seed[per_seed["stage"] == stages[-1]]
+    rows = []
+    for arm, g in final.groupby("arm", sort=False):
+        k, n = int(g["successes"].sum()), int(g["n"].sum())
+        ci = binomtest(k, n).proportion_ci(method="wilson")
+        row = {
+            "arm": arm,
+            "seeds": len(g),
+            "successes": k,
+            "n": n,
+            "rate": k / n,
+            "ci_low": ci.low,
+            "ci_high": ci.high,
+            "seed_mean": g["rate"].mean(),
+            "seed_std": g["rate"].std(ddof=1) if len(g) > 1 else 0.0,
+            "matched_base": g["matched_base"].iloc[0],
+        }
+        for st in stages:
+            gs = per_seed[(per_seed["arm"] == arm) & (per_seed["stage"] == st)]
+            row[f"rate:{st}"] = gs["successes"].sum() / gs["n"].sum()
+        rows.append(row)
+    summary = pd.DataFrame(rows)
+    rate = dict(zip(summary["arm"], summary["rate"], strict=True))
+    summary["base_rate"] = [
+        rate.get(b) if isinstance(b, str) else None for b in summary["matched_base"]
+    ]
+    summary["vs_base"] = summary["rate"] - summary["base_rate"].astype(float)
+    return summary

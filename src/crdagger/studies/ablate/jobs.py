@@ -1,0 +1,361 @@
+"""The job kinds of a study: what one child run does, in any process (spawned, Ray, or here).
+
+Each kind is ``fn(job, params, cfg, ctx, run, tracker) -> outputs``: ``params`` are the job's
+parameters with the ``@job.key`` references replaced by its dependencies' outputs, ``run`` the
+open child run, and ``outputs`` JSON-able (they are recorded in ``state.json`` and handed to
+the jobs that depend on this one):
+
+* ``collect`` — correction episodes from the base (a batch of one correction method);
+* ``labels`` — a labelled copy of a store (decomposition strategy + look-ahead; a copy, so
+  variants that need different labels never write into the same store);
+* ``dagger`` — rounds of collection + training (:func:`crdagger.studies.dagger.run_dagger`);
+* ``train-eval`` — train the variant, evaluate it; ``eval`` — evaluate a model made earlier;
+  ``dagger-eval`` — DAgger rounds, then evaluate the last model.
+
+:func:`run_job` opens the child run and calls the kind's function (the executors call it).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from crdagger.studies.ablate.plans import RESIDUAL_METHODS, Job, StudyContext
+from crdagger.studies.specs import AblationConfig
+
+__all__ = ["JOB_KINDS", "run_job"]
+
+
+def _resolve(x: Any, outputs: dict[str, dict]) -> Any:
+    if isinstance(x, str) and x.startswith("@"):
+        name, *path = x[1:].split(".")
+        v: Any = outputs[name]
+        for k in path:
+            v = v[int(k)] if isinstance(v, list) else v[k]
+        return v
+    if isinstance(x, dict):
+        return {k: _resolve(v, outputs) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_resolve(v, outputs) for v in x]
+    return x
+
+
+def _runtime(cfg: AblationConfig, law: str | None):
+    from crdagger.runtime.episode import RuntimeConfig
+
+    rt = RuntimeConfig(duration_s=cfg.episode_s)
+    return replace(rt, admittance=replace(rt.admittance, law=law)) if law else rt
+
+
+def _fit(cfg: AblationConfig, method: str, seed: int):
+    from crdagger.studies.pipeline import PipelineConfig
+    from crdagger.training.fit import FitConfig
+
+    kw: dict[str, Any] = {"seed": seed}
+    if cfg.batch_size is not None:
+        kw["batch_size"] = cfg.batch_size
+    if cfg.max_steps is not None:
+        kw["max_steps"] = cfg.max_steps
+    if method in RESIDUAL_METHODS:  # the residual's own defaults (ResidualTrainConfig)
+        return FitConfig(epochs=cfg.residual_epochs, warmup_steps=50, ema=False, **kw)
+    if method == "retrain":  # from scratch, so at the base's learning rate (docs/training.md)
+        return FitConfig(epochs=cfg.retrain_epochs, lr=PipelineConfig.base_lr, **kw)
+    return FitConfig(epochs=cfg.finetune_epochs, **kw)
+
+
+def _fresh(path: Path) -> Path:
+    """A job's own output path, emptied (a rerun after a crash starts clean)."""
+    if path.exists():
+        shutil.rmtree(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
+    from crdagger.data.store import EpisodeStore
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.sim.tasks import get_task
+
+    task = get_task(ctx.task)
+    store = _fresh(Path(ctx.directory) / "stores" / f"{job.name}.zarr")
+    ccfg = CollectConfig(
+        mode=p["mode"],
+        policy=ctx.base,
+        episodes=p["episodes"],
+        whole_episode=p["whole_episode"],
+        seed=p["collect_seed"],
+        runtime=_runtime(cfg, p["law"]),
+    )
+    run.use_model(ctx.base)
+    summary, ids = collect_to_store(task, ccfg, store)
+    success = summary.rates()[task.stages[-1]][0] / max(1, len(ids))
+    run.log_metrics(
+        {
+            "collect.success": success,
+            "collect.corrections": float(sum(summary.corrections)),
+            "collect.episodes": float(len(ids)),
+            "collect.rollouts_observed": float(summary.rollouts_observed),
+            "collect.wall_s": summary.wall_s,
+        }
+    )
+    run.log_output("dataset", store, digest=EpisodeStore.open(store).digest())
+    return {
+        "store": str(store),
+        "episodes": len(ids),
+        "success": success,
+        "corrections": int(sum(summary.corrections)),
+    }
+
+
+def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
+    from crdagger.data.decompose import DecomposeConfig, decompose_store, estimate_store_lookahead_s
+    from crdagger.data.store import EpisodeStore
+
+    src = EpisodeStore.open(p["source"])
+    run.log_dataset(src.path, src.digest(), src.path.name, context="training")
+    # As ensure_labels: data collected with a residual running is labelled against the base.
+    with_residual = any("residual" in src.streams(i) for i in src.episode_ids[:5])
+    reference = "base_commands" if with_residual else "pose_ref"
+    la = p["lookahead_ms"]
+    if la == "auto":
+        est = estimate_store_lookahead_s(src.path)
+        la = 1000.0 * est["lookahead_s"]
+        run.log_metrics({"labels.lookahead_fit_error_mm": est["error_mm"]})
+    out = _fresh(Path(ctx.directory) / "stores" / f"{job.name}.zarr")
+    rep = decompose_store(
+        src.path,
+        DecomposeConfig(
+            lookahead_ms=float(la),
+            strategy=p["strategy"],
+            reference=reference,
+            modes=tuple(p["modes"]),
+        ),
+        out=out,
+    )
+    if p["require_whole_episode"] and rep.whole_episode_episodes == 0:
+        raise ValueError(
+            f"store {src.path} has no whole-episode corrections, so the whole-episode arm would "
+            f"train on button-held segments only: collect some with `crdagger collect --mode delta "
+            f"--task {ctx.task} --episodes 50 --whole-episode 15` (or run the ablation with "
+            "--episodes N to collect a fresh batch)"
+        )
+    run.log_metrics(
+        {
+            "labels.lookahead_ms": float(la),
+            "labels.train_frames": float(rep.train_frames),
+            "labels.correction_frames": float(rep.correction_frames),
+            "labels.tracking_warnings": float(len(rep.warnings)),
+            "labels.whole_episode_episodes": float(rep.whole_episode_episodes),
+        }
+    )
+    run.log_dict(rep.to_json(), "decompose.json")
+    run.log_output("dataset", out)
+    return {
+        "store": str(out),
+        "lookahead_ms": float(la),
+        "strategy": p["strategy"],
+        "tracking_warnings": len(rep.warnings),
+        "train_frames": rep.train_frames,
+    }
+
+
+def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
+    from crdagger.evaluation import EvalConfig, evaluate_arms
+    from crdagger.sim.tasks import get_task
+
+    task = get_task(ctx.task)
+    store = _fresh(Path(ctx.directory) / "evals" / f"{job.name}.zarr")
+    ecfg = EvalConfig(
+        episodes=cfg.eval_episodes, seed=job.seed, workers=1, runtime=_runtime(cfg, p.get("law"))
+    )
+    run.use_model(spec.residual or spec.base)
+    res = evaluate_arms(task, [spec], ecfg, store)[0]
+    tab = res.table()
+    run.log_table(tab, "stagewise.csv")
+    run.log_metrics(
+        {f"eval.{r['stage']}": r["rate"] for r in tab.to_dict("records")}
+        | {"eval.success": res.success_rate(), "eval.wall_s": res.wall_s}
+    )
+    run.log_output("dataset", store)
+    return {
+        "arm": p["arm"],
+        "seed": job.seed,
+        "matched": p.get("matched"),
+        "eval_store": str(store),
+        "stages": {r["stage"]: [int(r["success"]), int(r["n"])] for r in tab.to_dict("records")},
+        "success": res.success_rate(),
+        "n": len(res.results),
+    }
+
+
+def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
+    from crdagger.data.store import EpisodeStore
+    from crdagger.runtime.policies import PolicySpec
+    from crdagger.training.methods import TrainRequest, train
+
+    method = p["method"]
+    out = _fresh(Path(ctx.directory) / "models" / job.name)
+    for d in p["data"]:
+        s = EpisodeStore.open(d)
+        run.log_dataset(s.path, s.digest(), s.path.name, context="training")
+    residual = method in RESIDUAL_METHODS
+    req = TrainRequest(
+        method=method,
+        task=ctx.task,
+        data=tuple(p["data"]),
+        out_dir=out,
+        base=None if method == "retrain" else Path(ctx.base),
+        fit=_fit(cfg, method, job.seed),
+        model=p.get("model") or {},
+        kl_weight=cfg.kl_weight,
+        options=p.get("options") or {},
+    )
+    if method != "retrain":
+        run.use_model(ctx.base)
+    t0 = time.perf_counter()
+    res = train(req)
+    run.log_metrics(
+        {
+            "train.best_val_loss": res.fit.best_val_loss
+            if res.fit.best_val_loss is not None
+            else float("nan"),
+            "train.n_train_samples": float(res.n_train_samples),
+            "train.wall_s": time.perf_counter() - t0,
+        }
+    )
+    run.log_output("model", out)
+    spec = PolicySpec(ctx.base, str(out)) if residual else PolicySpec(str(out))
+    return {**_evaluate(job, p, cfg, ctx, run, spec), "model": str(out)}
+
+
+def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
+    from crdagger.runtime.policies import PolicySpec
+
+    return _evaluate(job, p, cfg, ctx, run, PolicySpec(p["base"], p.get("residual")))
+
+
+def _dagger(job, p, cfg, ctx, run, tracker) -> list:
+    from crdagger import tracking
+    from crdagger.studies.dagger import DaggerConfig, run_dagger
+
+    dcfg = DaggerConfig(
+        task=ctx.task,
+        rounds=p["rounds"],
+        batch_size=p["batch_size"],
+        warmup=p["warmup"],
+        whole_episode=p["whole_episode"],
+        method="compliant-residual",
+        cumulative=p["cumulative"],
+        options=p["options"],
+        fit=_fit(cfg, "compliant-residual", job.seed),
+        seed=p["collect_seed"],
+    )
+
+    def run_step(name, params, fn):  # each round's step is a grandchild run of the study
+        tags = {
+            tracking.tags.STEP: name,
+            tracking.tags.TASK: ctx.task,
+            tracking.tags.STUDY: cfg.study,
+            tracking.tags.SEED: job.seed,
+        }
+        with tracker.run(
+            f"{job.name}/{name}", run.ref.experiment, params=params, tags=tags, parent=run
+        ) as r:
+            return fn(r)
+
+    results = run_dagger(dcfg, Path(ctx.base), run_step=run_step)
+    for r in results:
+        run.log_metrics(
+            {
+                "dagger.collect_success": r.collect_success,
+                "dagger.corrections": float(r.corrections),
+            },
+            step=r.round,
+        )
+    return results
+
+
+def _job_dagger(job, p, cfg, ctx, run, tracker) -> dict:
+    results = _dagger(job, p, cfg, ctx, run, tracker)
+    return {
+        "models": [str(r.model) for r in results],
+        "stores": [str(r.store) for r in results],
+        "collect_success": [r.collect_success for r in results],
+    }
+
+
+def _job_dagger_eval(job, p, cfg, ctx, run, tracker) -> dict:
+    from crdagger.runtime.policies import PolicySpec
+
+    results = _dagger(job, p, cfg, ctx, run, tracker)
+    ev = _evaluate(job, p, cfg, ctx, run, PolicySpec(ctx.base, str(results[-1].model)))
+    return {
+        **ev,
+        "model": str(results[-1].model),
+        "models": [str(r.model) for r in results],
+        "collect_success": [r.collect_success for r in results],
+    }
+
+
+JOB_KINDS: dict[str, Callable] = {
+    "collect": _job_collect,
+    "labels": _job_labels,
+    "dagger": _job_dagger,
+    "train-eval": _job_train_eval,
+    "eval": _job_eval,
+    "dagger-eval": _job_dagger_eval,
+}
+
+
+_TRACKERS: dict[tuple, Any] = {}
+
+
+def _worker_tracker(ref):
+    """One tracker per store and process: opening an MLflow sqlite client costs ~1 s."""
+    from crdagger import tracking
+
+    key = (ref.null, ref.tracking_uri, ref.pending_dir)
+    if key not in _TRACKERS:
+        _TRACKERS[key] = tracking.tracker_for(ref)
+    return _TRACKERS[key]
+
+
+def run_job(payload: dict[str, Any]) -> dict[str, Any]:
+    """Run one job as a child run of ``payload["ref"]`` (any process: spawned, Ray, or here).
+
+    ``payload``: ``job`` (:class:`Job`), ``cfg`` (:class:`AblationConfig`), ``ctx``
+    (:class:`StudyContext`), ``ref`` (the parent's :class:`~crdagger.tracking.RunRef`),
+    ``inputs`` (outputs of the job's dependencies). Returns the job's outputs (JSON-able).
+    """
+    import torch
+
+    from crdagger import tracking
+
+    torch.set_num_threads(1)
+    job: Job = payload["job"]
+    cfg: AblationConfig = payload["cfg"]
+    ctx: StudyContext = payload["ctx"]
+    ref = payload["ref"]
+    params = _resolve(job.params, payload["inputs"])
+    tracker = _worker_tracker(ref)
+    T = tracking.tags
+    tags = {T.STEP: f"ablate-{job.kind}", T.TASK: ctx.task, T.STUDY: cfg.study, T.SEED: job.seed}
+    if job.variant:
+        tags[T.VARIANT] = job.variant
+    t0 = time.perf_counter()
+    with tracker.run(
+        job.name,
+        ref.experiment,
+        params={"kind": job.kind, "variant": job.variant, "seed": job.seed, **params},
+        tags=tags,
+        parent=ref,
+    ) as run:
+        out = JOB_KINDS[job.kind](job, params, cfg, ctx, run, tracker)
+        out["wall_s"] = time.perf_counter() - t0
+        out["run_id"] = run.run_id
+        run.log_metrics({"wall_s": out["wall_s"]})
+    return out

@@ -1,0 +1,572 @@
+"""Planning: one planner per study kind turns an :class:`AblationConfig` into its jobs.
+
+A planner is pure (nothing runs, nothing is read): ``planner(cfg, ctx, seeds) -> list[Job]``,
+topologically ordered (a job comes after every job it reads from). :func:`plan_jobs` picks the
+study's planner from :data:`PLANNERS` and drops the variants the config did not select. A new
+study kind is a planner registered here, its variant names in :func:`~crdagger.studies.specs.
+study_variants`, and the job kinds it needs in :mod:`crdagger.studies.ablate.jobs`.
+
+:func:`resolve_context` resolves the inputs every job sees (the workspace's latest base, demos,
+corrections unless the config names them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from crdagger import workspace
+from crdagger.studies.specs import (
+    CORRECTION_METHODS,
+    TRACKING_VARIANTS,
+    UPDATE_METHODS,
+    AblationConfig,
+    study_variants,
+)
+
+__all__ = [
+    "ARM_KINDS",
+    "PLANNERS",
+    "RESIDUAL_METHODS",
+    "SHARED_STORE_STUDIES",
+    "Job",
+    "StudyContext",
+    "plan_jobs",
+    "resolve_context",
+    "residual_options",
+]
+
+SHARED_STORE_STUDIES = ("sampling", "decomposition", "update-method", "policy-head")
+RESIDUAL_METHODS = ("compliant-residual", "residual")
+ALL_MODES = ["delta", "whole-episode", "takeover", "offline"]
+DEFAULT_EPISODES = 50
+ARM_KINDS = ("train-eval", "eval", "dagger-eval")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One child run. ``params`` values starting with ``@job.key[.index]`` are replaced by that
+    job's outputs when this one starts (``deps`` lists those jobs)."""
+
+    name: str
+    kind: str
+    """collect | labels | dagger | train-eval | eval | dagger-eval"""
+    variant: str
+    """The study variant, the base arm's label (``base``, ``base-eq1``), or ``""`` (preparation)."""
+    seed: int
+    params: dict[str, Any]
+    deps: tuple[str, ...] = ()
+
+    @property
+    def is_arm(self) -> bool:
+        return self.kind in ARM_KINDS
+
+
+@dataclass
+class StudyContext:
+    """The resolved inputs every job sees (absolute paths)."""
+
+    task: str
+    directory: str
+    base: str
+    demos: str | None = None
+    corrections: str | None = None
+    """The shared corrections store (None: collected by a ``collect-shared`` job)."""
+    base_model: dict[str, Any] = field(default_factory=dict)
+    """The base's architecture, for retrain (the same network, trained from scratch)."""
+
+
+Planner = Callable[[AblationConfig, StudyContext, list[int]], list[Job]]
+"""``planner(cfg, ctx, seeds)``: every job of one study kind, for the repeats ``seeds``."""
+
+
+# ------------------------------------------------------------------------- residual options
+
+
+def residual_options(
+    strategy: str,
+    labels: str | None = None,
+    sampler: str = "post-onset",
+    head: str = "mlp",
+) -> dict[str, Any]:
+    """The residual's training options (``TrainRequest.options``) of every study arm — the one
+    place a study writes them. ``labels``: the labels job whose look-ahead the residual is
+    executed at (None: a DAgger arm, which labels its own rounds with the look-ahead estimated
+    from its first store)."""
+    options: dict[str, Any] = {
+        "sampler": sampler,
+        "sampler_weight": 4.0,
+        "sampler_window_s": 0.3,
+        "strategy": strategy,
+        "head": head,
+    }
+    if labels is not None:
+        options["lookahead_ms"] = f"@{labels}.lookahead_ms"
+    return options
+
+
+# ------------------------------------------------------------------------- shared pieces
+
+
+def _strategy(cfg: AblationConfig, task: str) -> str:
+    from crdagger.training.residual import DEFAULT_STRATEGY
+
+    return cfg.strategy or DEFAULT_STRATEGY.get(task, "whole-episode")
+
+
+def _whole(cfg: AblationConfig, task: str, n: int) -> int:
+    """Whole-episode corrections in a collected delta batch of ``n`` (the paper's 30% where the
+    task decomposes with the whole-episode strategy)."""
+    if cfg.whole_episode is not None:
+        return min(cfg.whole_episode, n)
+    return 0 if _strategy(cfg, task) == "zero-label" else round(0.3 * n)
+
+
+def _lookahead(cfg: AblationConfig) -> float | str:
+    """The labels' look-ahead of the studies that do not vary it: the spec's, else estimated."""
+    return "auto" if cfg.lookahead_ms is None else float(cfg.lookahead_ms)
+
+
+def _episodes(cfg: AblationConfig) -> int:
+    return cfg.episodes or DEFAULT_EPISODES
+
+
+def _slug(variant: str) -> str:
+    return variant.replace("/", "-")
+
+
+def _selected(cfg: AblationConfig) -> tuple[str, ...]:
+    return tuple(cfg.variants or study_variants(cfg.study, cfg.rounds))
+
+
+def _base_arm(seed: int, ctx: StudyContext, law: str | None = None) -> Job:
+    arm = "base" if law is None else f"base-{law}"
+    return Job(
+        f"{arm}-s{seed}",
+        "eval",
+        arm,
+        seed,
+        {"arm": arm, "base": ctx.base, "residual": None, "law": law},
+    )
+
+
+def _collect_job(
+    name: str, seed: int, mode: str, episodes: int, whole: int, collect_seed: int, law=None
+) -> Job:
+    return Job(
+        name,
+        "collect",
+        "",
+        seed,
+        {
+            "mode": mode,
+            "episodes": episodes,
+            "whole_episode": whole,
+            "collect_seed": collect_seed,
+            "law": law,
+        },
+    )
+
+
+def _labels_job(
+    name: str,
+    source: str,
+    strategy: str,
+    lookahead: float | str,
+    seed: int,
+    deps=(),
+    modes=None,
+    require_whole: bool = False,
+    law: str | None = None,
+) -> Job:
+    return Job(
+        name,
+        "labels",
+        "",
+        seed,
+        {
+            "source": source,
+            "strategy": strategy,
+            "lookahead_ms": lookahead,
+            "modes": modes or ["delta", "whole-episode"],
+            "require_whole_episode": require_whole,
+            "law": law,
+        },
+        tuple(deps),
+    )
+
+
+def _train_arm(
+    variant: str,
+    seed: int,
+    method: str,
+    labels: str,
+    ctx: StudyContext,
+    options: dict | None = None,
+    law: str | None = None,
+    matched: str = "base",
+) -> Job:
+    data = [f"@{labels}.store"]
+    params: dict[str, Any] = {"arm": variant, "matched": matched, "method": method, "law": law}
+    if method == "retrain":
+        data = [ctx.demos, *data]
+        params["model"] = ctx.base_model
+    params["data"] = data
+    if method in RESIDUAL_METHODS:
+        params["options"] = options or {}
+    return Job(f"{_slug(variant)}-s{seed}", "train-eval", variant, seed, params, (labels,))
+
+
+def _dagger_params(cfg: AblationConfig, task: str, seed: int, **rounds: Any) -> dict[str, Any]:
+    """A DAgger job's parameters: ``rounds`` (rounds, batch_size, warmup) and the rest."""
+    return {
+        **rounds,
+        "whole_episode": _whole(cfg, task, rounds["batch_size"]),
+        "collect_seed": seed + 1,
+        "cumulative": cfg.cumulative,
+        "options": residual_options(_strategy(cfg, task)),
+    }
+
+
+# ------------------------------------------------------------------------- one store for all arms
+
+
+def _shared_store_plan(
+    cfg: AblationConfig,
+    ctx: StudyContext,
+    seeds: list[int],
+    strategies: list[str],
+    arm: Callable[[str, int], Job],
+    whole: int | None = None,
+) -> list[Job]:
+    """One corrections store (the context's, else collected once), labelled once per strategy
+    in ``strategies`` (labels job ``labels-<strategy>``); per seed the base arm and
+    ``arm(variant, seed)`` for every variant. ``whole``: whole-episode corrections of a
+    collected batch (default: the task's rule)."""
+    jobs: list[Job] = []
+    deps: tuple[str, ...] = ()
+    source = ctx.corrections
+    if source is None:
+        n = _episodes(cfg)
+        whole = _whole(cfg, ctx.task, n) if whole is None else whole
+        jobs.append(
+            _collect_job("collect-shared", cfg.seed, "delta", n, min(whole, n), cfg.seed + 1)
+        )
+        source, deps = "@collect-shared.store", ("collect-shared",)
+    for st in strategies:
+        jobs.append(
+            _labels_job(
+                f"labels-{st}",
+                source,
+                st,
+                _lookahead(cfg),
+                cfg.seed,
+                deps,
+                require_whole=(cfg.study == "decomposition" and st == "whole-episode"),
+            )
+        )
+    for s in seeds:
+        jobs.append(_base_arm(s, ctx))
+        for v in study_variants(cfg.study):
+            jobs.append(arm(v, s))
+    return jobs
+
+
+def plan_sampling(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """uniform / around-onset / post-onset: only the residual's sample weights differ."""
+    st = _strategy(cfg, ctx.task)
+    lab = f"labels-{st}"
+    return _shared_store_plan(
+        cfg,
+        ctx,
+        seeds,
+        [st],
+        lambda v, s: _train_arm(
+            v, s, "compliant-residual", lab, ctx, residual_options(st, lab, sampler=v)
+        ),
+    )
+
+
+def plan_decomposition(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """zero-label / whole-episode: the same store labelled both ways; a collected batch gets
+    30% whole-episode corrections whatever the task's own strategy (the arm needs them)."""
+    n = _episodes(cfg)
+    whole = cfg.whole_episode if cfg.whole_episode is not None else round(0.3 * n)
+    return _shared_store_plan(
+        cfg,
+        ctx,
+        seeds,
+        ["zero-label", "whole-episode"],
+        lambda v, s: _train_arm(
+            v, s, "compliant-residual", f"labels-{v}", ctx, residual_options(v, f"labels-{v}")
+        ),
+        whole=whole,
+    )
+
+
+def plan_update_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """compliant-residual / residual / retrain / finetune / finetune-kl on one store."""
+    st = _strategy(cfg, ctx.task)
+    lab = f"labels-{st}"
+    return _shared_store_plan(
+        cfg, ctx, seeds, [st], lambda v, s: _train_arm(v, s, v, lab, ctx, residual_options(st, lab))
+    )
+
+
+def plan_policy_head(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """mlp / gaussian / flow heads of the compliant residual on one store."""
+    st = _strategy(cfg, ctx.task)
+    lab = f"labels-{st}"
+    return _shared_store_plan(
+        cfg,
+        ctx,
+        seeds,
+        [st],
+        lambda v, s: _train_arm(
+            v, s, "compliant-residual", lab, ctx, residual_options(st, lab, head=v)
+        ),
+    )
+
+
+# ------------------------------------------------------------------------- a batch per method
+
+
+def _per_correction_method(
+    cfg: AblationConfig,
+    ctx: StudyContext,
+    seeds: list[int],
+    methods: tuple[str, ...],
+    variant: Callable[[str, str], str],
+) -> list[Job]:
+    """Per seed: the base arm, and per correction method its own collected batch, its labels
+    and one arm ``variant(correction, update)`` per update method in ``methods``."""
+    n = _episodes(cfg)
+    strategy = _strategy(cfg, ctx.task)
+    jobs: list[Job] = []
+    for s in seeds:
+        jobs.append(_base_arm(s, ctx))
+        for c in CORRECTION_METHODS:
+            # offline demos carry no base command and no button: zero-label (module docstring)
+            st = "zero-label" if c == "offline" else strategy
+            whole = _whole(cfg, ctx.task, n) if c == "delta" else 0
+            jobs.append(_collect_job(f"collect-{c}-s{s}", s, c, n, whole, s + 1))
+            lab = f"labels-{c}-s{s}"
+            jobs.append(
+                _labels_job(
+                    lab,
+                    f"@collect-{c}-s{s}.store",
+                    st,
+                    _lookahead(cfg),
+                    s,
+                    (f"collect-{c}-s{s}",),
+                    modes=ALL_MODES,
+                )
+            )
+            for m in methods:
+                jobs.append(_train_arm(variant(c, m), s, m, lab, ctx, residual_options(st, lab)))
+    return jobs
+
+
+def plan_correction_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """delta / takeover / offline: each collects its own batch, then the compliant residual."""
+    return _per_correction_method(cfg, ctx, seeds, ("compliant-residual",), lambda c, m: c)
+
+
+def plan_main_comparison(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """{delta, takeover, offline} × every update method."""
+    return _per_correction_method(cfg, ctx, seeds, UPDATE_METHODS, lambda c, m: f"{c}/{m}")
+
+
+# ------------------------------------------------------------------------- control laws
+
+
+def plan_tracking(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """eq. 1 / eq. 2 × look-ahead off / estimated: a batch and a base arm per law; each arm
+    evaluated under the law its corrections were collected with."""
+    n = _episodes(cfg)
+    strategy = _strategy(cfg, ctx.task)
+    jobs: list[Job] = []
+    for s in seeds:
+        for law in ("eq1", "eq2"):
+            jobs.append(_base_arm(s, ctx, law))
+            jobs.append(
+                _collect_job(
+                    f"collect-{law}-s{s}", s, "delta", n, _whole(cfg, ctx.task, n), s + 1, law
+                )
+            )
+        for v, (law, la) in TRACKING_VARIANTS.items():
+            lab = f"labels-{law}-{'la-est' if la == 'auto' else 'la0'}-s{s}"
+            if not any(j.name == lab for j in jobs):
+                jobs.append(
+                    _labels_job(
+                        lab,
+                        f"@collect-{law}-s{s}.store",
+                        strategy,
+                        la,
+                        s,
+                        (f"collect-{law}-s{s}",),
+                        law=law,
+                    )
+                )
+            jobs.append(
+                _train_arm(
+                    v,
+                    s,
+                    "compliant-residual",
+                    lab,
+                    ctx,
+                    residual_options(strategy, lab),
+                    law=law,
+                    matched=f"base-{law}",
+                )
+            )
+    return jobs
+
+
+# ------------------------------------------------------------------------- DAgger rounds
+
+
+def plan_batch_size(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """One batch of ``episodes`` vs a 40% warm-up then ``rounds`` updates of 20% each."""
+    n = _episodes(cfg)
+    small, first = max(1, round(0.2 * n)), max(1, round(0.4 * n))
+    arms = {
+        "one-batch": {"rounds": 1, "batch_size": n, "warmup": None},
+        "small-batches": {"rounds": 1 + cfg.rounds, "batch_size": small, "warmup": first},
+    }
+    jobs: list[Job] = []
+    for s in seeds:
+        jobs.append(_base_arm(s, ctx))
+        for v, a in arms.items():
+            params = {"arm": v, "matched": "base", "base": ctx.base}
+            jobs.append(
+                Job(
+                    f"{v}-s{s}", "dagger-eval", v, s, params | _dagger_params(cfg, ctx.task, s, **a)
+                )
+            )
+    return jobs
+
+
+def plan_multi_batch(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """One DAgger run of ``rounds`` batches per seed; every round's residual evaluated."""
+    n = _episodes(cfg)
+    jobs: list[Job] = []
+    for s in seeds:
+        jobs.append(_base_arm(s, ctx))
+        dj = f"dagger-s{s}"
+        params = _dagger_params(cfg, ctx.task, s, rounds=cfg.rounds, batch_size=n, warmup=None)
+        jobs.append(Job(dj, "dagger", "", s, params))
+        for r, v in enumerate(study_variants(cfg.study, cfg.rounds)):
+            jobs.append(
+                Job(
+                    f"{v}-s{s}",
+                    "eval",
+                    v,
+                    s,
+                    {
+                        "arm": v,
+                        "matched": "base",
+                        "base": ctx.base,
+                        "residual": f"@{dj}.models.{r}",
+                        "law": None,
+                    },
+                    (dj,),
+                )
+            )
+    return jobs
+
+
+PLANNERS: dict[str, Planner] = {
+    "sampling": plan_sampling,
+    "decomposition": plan_decomposition,
+    "update-method": plan_update_method,
+    "policy-head": plan_policy_head,
+    "correction-method": plan_correction_method,
+    "batch-size": plan_batch_size,
+    "multi-batch": plan_multi_batch,
+    "tracking": plan_tracking,
+    "main-comparison": plan_main_comparison,
+}
+
+
+def plan_jobs(cfg: AblationConfig, ctx: StudyContext) -> list[Job]:
+    """Every job of the study (pure: nothing runs, nothing is read)."""
+    seeds = [cfg.seed + k for k in range(cfg.seeds)]
+    return _prune(PLANNERS[cfg.study](cfg, ctx, seeds), set(_selected(cfg)))
+
+
+def _prune(jobs: list[Job], keep: set[str]) -> list[Job]:
+    """Drop unselected variants and the preparation only they needed (base arms stay)."""
+    arms = [j for j in jobs if j.is_arm and (j.variant in keep or j.variant.startswith("base"))]
+    need = {j.name for j in arms}
+    by_name = {j.name: j for j in jobs}
+    stack = [d for j in arms for d in j.deps]
+    while stack:
+        d = stack.pop()
+        if d not in need:
+            need.add(d)
+            stack.extend(by_name[d].deps)
+    return [j for j in jobs if j.name in need]
+
+
+# ------------------------------------------------------------------------- inputs
+
+
+def _needs(cfg: AblationConfig) -> tuple[bool, bool]:
+    """(needs demos, needs a shared corrections store from the workspace)."""
+    selected = _selected(cfg)
+    demos = cfg.study in ("update-method", "main-comparison") and any(
+        v.endswith("retrain") for v in selected
+    )
+    collect = cfg.corrections == "collect" or (cfg.corrections is None and cfg.episodes is not None)
+    return demos, cfg.study in SHARED_STORE_STUDIES and not collect
+
+
+def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
+    """Resolve the inputs (default: the workspace's latest); :class:`MissingStepError` names
+    the step to run when one is missing."""
+    from crdagger.policies.checkpoint import read_checkpoint
+
+    task = cfg.task or workspace.default_task()
+    hint = f" (or `crdagger pipeline --task {task}`, which makes demos, a base and corrections)"
+
+    def existing(p: str | None, what: str, latest: Callable[[], Path]) -> str:
+        if p is None:
+            try:
+                return str(latest().resolve())
+            except workspace.MissingStepError as e:
+                raise workspace.MissingStepError(f"{e}{hint}") from None
+        path = Path(p).resolve()
+        if not path.exists():
+            raise workspace.MissingStepError(f"{what} {path} does not exist{hint}")
+        return str(path)
+
+    base = existing(cfg.base, "base checkpoint", lambda: workspace.latest_model(task, "base"))
+    needs_demos, needs_corr = _needs(cfg)
+    demos = (
+        existing(cfg.demos, "demos store", lambda: workspace.latest_store(task, "demos"))
+        if needs_demos
+        else None
+    )
+    corr = (
+        existing(
+            cfg.corrections,
+            "corrections store",
+            lambda: workspace.latest_store(task, "corrections"),
+        )
+        if needs_corr
+        else None
+    )
+    model: dict[str, Any] = {}
+    if needs_demos:
+        model = {k: v for k, v in read_checkpoint(base).model_config.items() if k != "obs_dim"}
+    return StudyContext(
+        task=task,
+        directory=str(directory.resolve()),
+        base=base,
+        demos=demos,
+        corrections=corr,
+        base_model=model,
+    )
