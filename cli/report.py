@@ -36,7 +36,7 @@ Stores = Annotated[list[Path] | None, typer.Option(help="Episode store (repeatab
 _HEADLINE = {
     "velocity-smoothness": "summary",
     "distribution-shift": "distance",
-    "stagewise": "stagewise",
+    "stagewise": "headline",
     "tracking-error": "episodes",
     "ablation": "headline",
 }

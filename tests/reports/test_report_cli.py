@@ -212,3 +212,38 @@ def test_report_is_logged_as_an_mlflow_run(filled, tmp_path, monkeypatch):
     arts = {a.path for a in client.list_artifacts(d["run_id"])}
     assert {"stagewise.png", "stagewise.csv", "summary.json"} <= arts
     assert [i.dataset.name for i in run.inputs.dataset_inputs] == ["evaluation"]
+
+
+def test_stagewise_table_tells_the_arms_apart_at_80_columns(workspace):
+    # a real run of the command (its own terminal width): the base and base + residual of one
+    # `crdagger eval --residual` store, every cell whole at 80 columns
+    import os
+    import subprocess
+    import sys
+
+    base = "base-20261214T230743435820Z"
+    res = f"{base}+compliant-residual-20261214T231502123456Z"
+    stages = ("aligned_over_axis", "started_on_axis", "fully_seated")
+    ws_store(
+        workspace,
+        "evaluations",
+        1,
+        [eval_episode(base, dict.fromkeys(stages, False))] * 2
+        + [eval_episode(res, dict.fromkeys(stages, True))] * 3,
+    )
+    env = {**os.environ, "COLUMNS": "80", "CRDAGGER_NO_TRACK": "1"}
+    r = subprocess.run(
+        [sys.executable, "-m", "crdagger.cli.main", "report", "stagewise"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert max(len(line) for line in lines) <= 80
+    assert "…" not in r.stdout  # nothing truncated
+    rows = [[c.strip() for c in line.strip("│").split("│")] for line in lines if line[:1] == "│"]
+    assert [r[0] for r in rows] == ["base", "", "", "base + compliant residual", "", ""]
+    assert [r[1] for r in rows] == [*stages, *stages]  # one line each: no cell wrapped
+    assert [r[2] for r in rows] == ["0/2 = 0%"] * 3 + ["3/3 = 100%"] * 3

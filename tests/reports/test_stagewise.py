@@ -94,3 +94,64 @@ def test_stagewise_bad_inputs(tmp_path):
     nostage = write_store(tmp_path / "ns.zarr", [ep])
     with pytest.raises(InputError, match="no stage results"):
         stagewise_success(nostage)
+
+
+BASE = "base-20261214T230743435820Z"
+RESIDUAL = f"{BASE}+compliant-residual-20261214T231502123456Z"
+NO_FORCE = f"{BASE}+residual-20261214T232000000000Z"
+GEAR = ("aligned_over_axis", "started_on_axis", "fully_seated")
+
+
+def _gear(policy, rows):
+    return [eval_episode(policy, dict(zip(GEAR, map(bool, r), strict=True))) for r in rows]
+
+
+def test_arms_are_named_by_method_and_the_models_are_in_the_csv(tmp_path):
+    store = write_store(
+        tmp_path / "e.zarr",
+        _gear(BASE, [(1, 0, 0)]) + _gear(RESIDUAL, [(1, 1, 1)]) + _gear(NO_FORCE, [(1, 1, 0)]),
+    )
+    rep = stagewise_success(store)
+    t = rep.tables["stagewise"]
+    methods = ["base", "base + compliant residual", "base + residual (no force)"]
+    assert list(dict.fromkeys(t["method"])) == methods
+    assert dict(zip(t["method"], t["policy"], strict=True)) == dict(
+        zip(methods, [BASE, RESIDUAL, NO_FORCE], strict=True)
+    )
+    csv = rep.save(tmp_path / "out")["stagewise.csv"].read_text()
+    assert RESIDUAL in csv and "base + compliant residual" in csv
+    legend = [x.get_text() for x in rep.figures["stagewise"].axes[0].get_legend().get_texts()]
+    assert legend == [f"{m} (n=1)" for m in methods]
+    assert set(rep.summary["tasks"]["gear-insert"]) == set(methods)
+    assert rep.summary["tasks"]["gear-insert"]["base"]["policy"] == BASE
+    rep.close()
+
+
+def test_two_models_of_one_method_keep_their_own_names(tmp_path):
+    # pooled from two stores: two different bases are two arms, not one "base"
+    other = "base-20261215T000000000000Z"
+    a = write_store(tmp_path / "a.zarr", _gear(BASE, [(1, 0, 0)]))
+    b = write_store(tmp_path / "b.zarr", _gear(other, [(1, 1, 0)]) + _gear("expert", [(1, 1, 1)]))
+    t = stagewise_success([a, b]).tables["stagewise"]
+    assert list(dict.fromkeys(t["method"])) == [BASE, other, "expert"]
+
+
+def test_stage_tick_labels_do_not_overlap(tmp_path):
+    store = write_store(
+        tmp_path / "e.zarr", _gear(BASE, [(1, 0, 0)] * 2) + _gear(RESIDUAL, [(1, 1, 1)])
+    )
+    rep = stagewise_success(store)
+    fig = rep.figures["stagewise"]
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    ax = fig.axes[0]
+    boxes = [t.get_window_extent(renderer) for t in ax.get_xticklabels() if t.get_text()]
+    assert len(boxes) == 3
+    for i, b in enumerate(boxes):
+        for c in boxes[i + 1 :]:
+            assert not b.overlaps(c), (b, c)
+    # every stage name is shown whole (wrapped, not cut)
+    shown = ["_".join(t.get_text().split()) for t in ax.get_xticklabels()]
+    assert all(s in shown[k] for k, s in enumerate(GEAR)), shown
+    rep.save(tmp_path / "out")
+    rep.close()

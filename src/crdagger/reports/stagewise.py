@@ -4,12 +4,18 @@ that stage).
 
 An episode reaches stage ``k`` when it reached every stage ``<= k`` (the tasks already record
 ``stage_results`` that way; it is enforced here again so hand-made or merged stores agree).
-Methods are named by the episodes' ``meta.policy`` unless the caller labels a store.
+Arms are told apart by the episodes' ``meta.policy`` (the model directories that ran, e.g.
+``base-<stamp>+compliant-residual-<stamp>``) unless the caller labels a store, and named by
+method as the paper names them ("base", "base + compliant residual"); the model names stay in
+the table's ``policy`` column.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import textwrap
+from collections import Counter
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -19,7 +25,14 @@ from scipy.stats import binomtest
 from crdagger.data.schema import EpisodeMeta
 from crdagger.reports.common import InputError, Report, StoresArg, input_record, open_stores, pyplot
 
-__all__ = ["method_label", "stagewise_success", "stagewise_table", "wilson_ci"]
+__all__ = [
+    "METHOD_NAMES",
+    "method_label",
+    "method_name",
+    "stagewise_success",
+    "stagewise_table",
+    "wilson_ci",
+]
 
 
 def wilson_ci(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -37,6 +50,45 @@ def method_label(meta: EpisodeMeta, store_path: str | os.PathLike[str]) -> str:
     return meta.policy or os.path.basename(os.fspath(store_path)).removesuffix(".zarr")
 
 
+METHOD_NAMES = {
+    "base": "base",
+    "retrain": "retrain",
+    "finetune": "finetune",
+    "finetune-kl": "finetune + KL",
+    "compliant-residual": "compliant residual",
+    "residual": "residual (no force)",
+    "expert": "expert",
+    "degraded-expert": "degraded expert",
+}
+"""The paper's name of each model kind (``crdagger train --method``) and scripted policy."""
+
+# a model directory as the workspace names it (workspace.new_model_dir): <kind>-<stamp>
+_MODEL_DIR = re.compile(r"^(?P<kind>[a-z0-9-]+?)-\d{8}T\d{12}Z$")
+_SCRIPTED = ("expert", "degraded-expert")
+
+
+def method_name(policy: str) -> str | None:
+    """The method a policy label stands for: ``base-<stamp>+compliant-residual-<stamp>`` ->
+    ``"base + compliant residual"``; None when a part is not a workspace model or a scripted
+    policy (a directory the user named: the label is kept as it is)."""
+    names = []
+    for part in policy.split("+"):
+        m = _MODEL_DIR.match(part)
+        kind = part if part in _SCRIPTED else m["kind"] if m else None
+        if kind not in METHOD_NAMES:
+            return None
+        names.append(METHOD_NAMES[kind])
+    return " + ".join(names)
+
+
+def _arm_names(keys: Iterable[str], verbatim: set[str]) -> dict[str, str]:
+    """Each arm's display name: its method (``verbatim`` keys, the caller's labels, as given).
+    Two arms that would share a name (two bases pooled from two stores) keep their own keys."""
+    named = {k: k if k in verbatim else (method_name(k) or k) for k in keys}
+    count = Counter(named.values())
+    return {k: n if count[n] == 1 else k for k, n in named.items()}
+
+
 def _stage_order(metas: Iterable[EpisodeMeta]) -> list[str]:
     order: list[str] = []
     for m in metas:
@@ -51,7 +103,8 @@ def stagewise_table(
 ) -> pd.DataFrame:
     """``(method, meta)`` pairs -> one row per task × method × stage.
 
-    Columns: ``task``, ``method``, ``stage_index`` (1-based), ``stage``, ``successes``, ``n``,
+    Columns: ``task``, ``method``, ``policy`` (the episodes' ``meta.policy``: the models that
+    ran, ``; ``-joined if several), ``stage_index`` (1-based), ``stage``, ``successes``, ``n``,
     ``rate``, ``ci_low``, ``ci_high`` (Wilson, ``confidence``). Stages keep the order the
     episodes record them in; a stage an episode does not list counts as not reached.
     """
@@ -63,6 +116,7 @@ def stagewise_table(
         stages = _stage_order(m for _, m in of_task)
         for method in dict.fromkeys(lab for lab, _ in of_task):
             metas = [m for lab, m in of_task if lab == method]
+            policy = "; ".join(dict.fromkeys(m.policy for m in metas if m.policy))
             reached = np.array([[m.stage_results.get(s, False) for s in stages] for m in metas])
             upto = np.cumprod(reached, axis=1).astype(bool) if stages else reached
             for k, stage in enumerate(stages):
@@ -72,6 +126,7 @@ def stagewise_table(
                     {
                         "task": task,
                         "method": method,
+                        "policy": policy,
                         "stage_index": k + 1,
                         "stage": stage,
                         "successes": ok,
@@ -81,7 +136,8 @@ def stagewise_table(
                         "ci_high": hi,
                     }
                 )
-    cols = ["task", "method", "stage_index", "stage", "successes", "n", "rate", "ci_low", "ci_high"]
+    cols = ["task", "method", "policy", "stage_index", "stage", "successes", "n", "rate"]
+    cols += ["ci_low", "ci_high"]
     return pd.DataFrame(rows, columns=cols)
 
 
@@ -125,7 +181,10 @@ def stagewise_success(
             (s, [(lab, i) for lab, i in eps if owner[lab] == k])
             for k, (s, eps) in enumerate(per_store)
         ]
-    pairs = [(lab, store.meta(i)) for store, eps in per_store for lab, i in eps]
+    names = _arm_names(
+        (lab for _, eps in per_store for lab, _ in eps), {lab for lab in labels if lab}
+    )
+    pairs = [(names[lab], store.meta(i)) for store, eps in per_store for lab, i in eps]
     if not pairs:
         raise InputError("no evaluation episodes in " + ", ".join(str(s.path) for s in opened))
     if not any(m.stage_results for _, m in pairs):
@@ -136,6 +195,7 @@ def stagewise_success(
     for task, dt in table.groupby("task", sort=False):
         summary["tasks"][task] = {
             method: {
+                "policy": dm["policy"].iloc[0],
                 "n": int(dm["n"].iloc[0]),
                 "stages": {
                     r["stage"]: {
@@ -150,8 +210,32 @@ def stagewise_success(
         }
     fig = _plot(table, confidence)
     return Report(
-        "stagewise", summary, tables={"stagewise": table}, figures={"stagewise": fig}, inputs=inputs
+        "stagewise",
+        summary,
+        tables={"stagewise": table, "headline": _headline(table, confidence)},
+        figures={"stagewise": fig},
+        inputs=inputs,
     )
+
+
+def _headline(table: pd.DataFrame, confidence: float) -> pd.DataFrame:
+    """The stage-wise table formatted for reading at 80 columns: a method's name on its first
+    row only, stages in order, counts and the interval in percent (the task only when there
+    are several)."""
+    rows = []
+    for (task, method), dm in table.groupby(["task", "method"], sort=False):
+        for k, r in enumerate(dm.to_dict("records")):
+            rows.append(
+                {
+                    "task": task if k == 0 else "",
+                    "method": method if k == 0 else "",
+                    "stage": r["stage"],
+                    "success": f"{r['successes']}/{r['n']} = {r['rate']:.0%}",
+                    f"{confidence:.0%} CI": f"[{r['ci_low']:.0%}, {r['ci_high']:.0%}]",
+                }
+            )
+    out = pd.DataFrame(rows)
+    return out if table["task"].nunique() > 1 else out.drop(columns="task")
 
 
 def _plot(table: pd.DataFrame, confidence: float):
@@ -189,9 +273,9 @@ def _plot(table: pd.DataFrame, confidence: float):
             )
             for xi, r, top in zip(x, rate, dm["ci_high"].to_numpy(), strict=True):
                 ax.text(xi, top + 0.015, f"{r:.0%}", ha="center", va="bottom", fontsize=8)
-        ax.set_xticks(
-            np.arange(len(stages)), [f"{k + 1}. {s}" for k, s in enumerate(stages)], fontsize=9
-        )
+        # stage names wrapped at their underscores, so neighbouring labels never run together
+        ticks = [textwrap.fill(f"{k + 1}. {s.replace('_', ' ')}", 16) for k, s in enumerate(stages)]
+        ax.set_xticks(np.arange(len(stages)), ticks, fontsize=9)
         ax.set_ylim(0, 1.12)
         ax.yaxis.set_major_formatter(PercentFormatter(1.0))
         ax.set_ylabel("success up to stage")
