@@ -56,19 +56,29 @@ def train(
         Path | None,
         typer.Option(help="Continue the run in this directory from its last saved step."),
     ] = None,
+    # Residual options: None leaves the default of crdagger.training.request.ResidualOptions
+    # (the one place they live; the help names them).
     sampler: Annotated[
-        str, typer.Option(help="Residuals: uniform | around-onset | post-onset (denser after correction starts).")
-    ] = "post-onset",
-    sampler_weight: Annotated[float, typer.Option(help="Residuals: how much denser the window is.")] = 4.0,
-    sampler_window: Annotated[float, typer.Option(help="Residuals: dense window length [s].")] = 0.3,
+        str | None,
+        typer.Option(help="Residuals: uniform | around-onset | post-onset (default: post-onset, denser after a correction starts)."),
+    ] = None,
+    sampler_weight: Annotated[
+        float | None, typer.Option(help="Residuals: how much denser the window is (default: 4).")
+    ] = None,
+    sampler_window: Annotated[
+        float | None, typer.Option(help="Residuals: dense window length [s] (default: 0.3).")
+    ] = None,
     strategy: Annotated[
         str | None,
         typer.Option(help="Residuals: decomposition zero-label | whole-episode (default: the paper's choice for the task)."),
     ] = None,
-    head: Annotated[str, typer.Option(help="Residuals: action head mlp | gaussian | flow.")] = "mlp",
+    head: Annotated[
+        str | None, typer.Option(help="Residuals: action head mlp | gaussian | flow (default: mlp).")
+    ] = None,
     lookahead_ms: Annotated[
-        str, typer.Option(help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (estimated latency).")
-    ] = "auto",
+        str | None,
+        typer.Option(help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (default: the store's labels, else the estimated latency)."),
+    ] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Annotated[
         bool, typer.Option("--json", help="Print machine-readable output only.")
@@ -112,7 +122,7 @@ def train(
                 out_dir=out,
                 fit=fit_cfg,
                 kl_weight=kl_weight,
-                options=options if method in ("compliant-residual", "residual") else {},
+                options=options if method in ("compliant-residual", "residual") else None,
             )
         result = _tracked_train(request, resume is not None, json, no_track)
     except MissingStepError as e:
@@ -136,25 +146,20 @@ def train(
     console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
 
 
-def residual_options(sampler, weight, window, strategy, head, lookahead_ms) -> dict[str, Any]:
-    """Validated residual options for ``TrainRequest.options``."""
-    from crdagger.data.samplers import SamplerConfig
-    from crdagger.policies.residual import HEADS
+def residual_options(sampler=None, weight=None, window=None, strategy=None, head=None, lookahead_ms=None):
+    """Validated :class:`~crdagger.training.request.ResidualOptions` from the command line's
+    values; ``None`` leaves a field at its default (raises ValueError naming a bad value)."""
+    from crdagger.training.request import ResidualOptions
 
-    SamplerConfig(kind=sampler, weight=weight, window_s=window)  # raises ValueError on bad input
-    if strategy not in (None, "zero-label", "whole-episode"):
-        raise ValueError(f"unknown strategy {strategy!r}; choose zero-label or whole-episode")
-    if head not in HEADS:
-        raise ValueError(f"unknown head {head!r}; choose one of {', '.join(HEADS)}")
-    if lookahead_ms != "auto":
-        try:
-            la = float(lookahead_ms)
-        except ValueError:
-            raise ValueError(f"--lookahead-ms must be a number or 'auto', got {lookahead_ms!r}") from None
-        if not la >= 0:
-            raise ValueError(f"--lookahead-ms must be >= 0, got {la}")
-        lookahead_ms = la
-    return {"sampler": sampler, "sampler_weight": weight, "sampler_window_s": window, "strategy": strategy, "head": head, "lookahead_ms": lookahead_ms}
+    given = {
+        "sampler": sampler,
+        "sampler_weight": weight,
+        "sampler_window_s": window,
+        "strategy": strategy,
+        "head": head,
+        "lookahead_ms": lookahead_ms,
+    }
+    return ResidualOptions.from_dict({k: v for k, v in given.items() if v is not None})
 
 
 def _tracked_train(request, resume: bool, quiet: bool, no_track: bool):

@@ -16,6 +16,7 @@ from pathlib import Path
 from crdagger import workspace
 from crdagger.runtime.episode import RuntimeConfig
 from crdagger.training.fit import FitConfig
+from crdagger.training.request import ResidualOptions
 
 
 @dataclass
@@ -31,8 +32,8 @@ class DaggerConfig:
     """Whole-episode corrections per round (the paper: 15 of 50)."""
     method: str = "compliant-residual"
     cumulative: bool = True
-    options: dict = field(default_factory=dict)
-    """Residual options (sampler, head, strategy, lookahead_ms)."""
+    options: ResidualOptions | dict | None = None
+    """Residual options (``None``: the defaults; a dict of their flat keys is validated)."""
     fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30))
     seed: int = 0
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
@@ -114,7 +115,7 @@ def run_dagger(
             out_dir=out,
             base=base,
             fit=cfg.fit,
-            options=dict(cfg.options),
+            options=cfg.options,
         )
 
         def fit(run, req=req):

@@ -15,9 +15,9 @@ into ``out_dir``), optional early stop, the resumable state in ``out_dir/last/``
 
 Determinism: the batch order of epoch ``e`` is drawn from ``np.random.default_rng([seed, e])``
 and the loss's randomness (diffusion step and noise) from a ``torch.Generator`` seeded with
-``(seed, step)``. Nothing depends on how many steps ran in this process, so the same seed gives
-identical weights on CPU, and a run resumed from ``last/`` ends bit-identical to one that was
-never interrupted.
+``(seed, step)``; dropout draws from torch's global generator, whose state is saved with the
+resumable state. So the same seed gives identical weights on CPU, and a run resumed from
+``last/`` ends bit-identical to one that was never interrupted.
 
 Data (``BatchSource``): ``len(data)`` samples, ``data.batch(indices) -> dict[str, Tensor]``, and
 optionally ``data.sample_weights`` ``(N,)`` — then each epoch draws N samples with replacement
@@ -372,6 +372,7 @@ def fit(
     step, best, best_step, bad_evals = 0, math.inf, None, 0
     history: list[dict[str, float]] = []
     saved_model = False
+    resumed_running = None
     if resume and (state := load_fit_state(out)) is not None:
         if state["fit_config"] != cfg.to_json():
             diff = {
@@ -389,6 +390,10 @@ def fit(
         best = float(state["best_val_loss"])
         history = [dict(h) for h in state["history"]]
         saved_model = bool(state["saved_model"])
+        # States written before these were saved resume without them.
+        if "torch_rng" in state:
+            torch.set_rng_state(state["torch_rng"])
+        resumed_running = (float(state.get("running", 0.0)), int(state.get("running_n", 0)))
     start_step = step
     n_trainable = sum(p.numel() for p in params)
     for cb in callbacks:
@@ -428,6 +433,12 @@ def fit(
                 "bad_evals": bad_evals,
                 "saved_model": saved_model,
                 "history": history,
+                # Dropout draws from torch's global generator: save it so that a resumed
+                # run draws the masks an uninterrupted one would.
+                "torch_rng": torch.get_rng_state(),
+                # The train loss since the last validation (its mean is the next row's).
+                "running": running,
+                "running_n": running_n,
             },
         )
         write_curves(out, history)
@@ -438,6 +449,8 @@ def fit(
     model.train()
     order, order_epoch = None, -1
     running, running_n, last_loss = 0.0, 0, None
+    if resumed_running is not None:
+        running, running_n = resumed_running
     stopped_early = False
     while step < total:
         epoch, pos = divmod(step, steps_per_epoch)

@@ -21,10 +21,11 @@ workspace (latest stores of the kinds the method reads, the latest base model) a
     noise predictions (DPOK, Fan et al. 2023, eq. 9), so it keeps the finetuned policy's
     predictions near the base's where the corrections say nothing.
 ``compliant-residual``, ``residual``
-    registered placeholders for issue 7 (they raise :class:`MethodNotImplementedError`).
+    the residual over a frozen base (:mod:`crdagger.training.residual`), configured by
+    :class:`~crdagger.training.request.ResidualOptions`.
 
 Adding a method: ``register_method(Method(name=..., summary=..., data_kinds=(...),
-needs_base=..., run=fn))`` where ``fn(request, callbacks) -> TrainResult``; build data with
+needs_base=..., run=fn))`` where ``fn(request, callbacks, resume) -> TrainResult``; build data with
 :mod:`crdagger.training.datasets` (or your own ``BatchSource``), call
 :func:`crdagger.training.fit.fit`, and write the checkpoint with
 :func:`crdagger.policies.checkpoint.save_policy`.
@@ -33,22 +34,24 @@ needs_base=..., run=fn))`` where ``fn(request, callbacks) -> TrainResult``; buil
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from crdagger import workspace
-from crdagger.training.fit import FitCallback, FitConfig, FitResult
+from crdagger.training.fit import FitCallback
+from crdagger.training.request import ResidualOptions, TrainRequest, TrainResult
+from crdagger.training.residual import run_residual_method
 
 __all__ = [
     "METHODS",
     "Method",
     "MethodNotImplementedError",
+    "ResidualOptions",
     "TrainRequest",
     "TrainResult",
     "get_method",
@@ -65,96 +68,8 @@ class MethodNotImplementedError(NotImplementedError):
     """A registered method whose implementation has not landed yet."""
 
 
-@dataclass(frozen=True)
-class TrainRequest:
-    """Everything one ``crdagger train`` run needs (saved as ``train_request.json``).
-
-    Attributes:
-        method: a registered method name.
-        task: the task every store and the base checkpoint must be for.
-        data: episode stores to train on.
-        out_dir: the run / checkpoint directory.
-        base: base checkpoint directory (finetune, finetune-kl, the residuals).
-        fit: optimisation settings.
-        model: overrides of :class:`~crdagger.policies.diffusion.DiffusionConfig` fields for
-            methods that build a new network (``down_dims``, ``embed_dim``, ...).
-        kl_weight: weight of the finetune-kl regulariser.
-        correction_label: robot column labelling correction episodes (``pose_meas``: the
-            corrected robot pose; or ``pose_cmd``).
-        options: method-specific extras (the residual's sampler, strategy, head, ...).
-    """
-
-    method: str
-    task: str
-    data: tuple[Path, ...]
-    out_dir: Path
-    base: Path | None = None
-    fit: FitConfig = field(default_factory=FitConfig)
-    model: dict[str, Any] = field(default_factory=dict)
-    kl_weight: float = 1.0
-    correction_label: str = "pose_meas"
-    options: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
-        object.__setattr__(self, "out_dir", Path(self.out_dir))
-        if self.base is not None:
-            object.__setattr__(self, "base", Path(self.base))
-        if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
-            raise ValueError(f"kl_weight must be >= 0, got {self.kl_weight}")
-        if self.correction_label not in ("pose_meas", "pose_cmd"):
-            raise ValueError("correction_label must be pose_meas or pose_cmd")
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["data"] = [str(p) for p in self.data]
-        d["out_dir"] = str(self.out_dir)
-        d["base"] = None if self.base is None else str(self.base)
-        d["fit"] = self.fit.to_json()
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> TrainRequest:
-        d = dict(d)
-        d["fit"] = FitConfig.from_json(d["fit"])
-        return cls(**d)
-
-
-@dataclass
-class TrainResult:
-    """What a method produced: the checkpoint directory and the numbers worth reporting."""
-
-    method: str
-    task: str
-    out_dir: Path
-    fit: FitResult
-    n_train_samples: int
-    n_val_samples: int
-    n_train_episodes: int
-    n_val_episodes: int
-    n_parameters: int
-    n_trainable: int
-    data: list[dict[str, Any]] = field(default_factory=list)
-
-    def to_json(self) -> dict[str, Any]:
-        fit = self.fit.to_json()
-        fit.pop("history", None)
-        return {
-            "method": self.method,
-            "task": self.task,
-            "checkpoint": str(self.out_dir),
-            "n_train_samples": self.n_train_samples,
-            "n_val_samples": self.n_val_samples,
-            "n_train_episodes": self.n_train_episodes,
-            "n_val_episodes": self.n_val_episodes,
-            "n_parameters": self.n_parameters,
-            "n_trainable": self.n_trainable,
-            "fit": fit,
-            "data": [{k: v for k, v in d.items() if k != "episodes"} for d in self.data],
-        }
-
-
-RunFn = Callable[[TrainRequest, Sequence[FitCallback]], TrainResult]
+# run(request, callbacks, resume) -> TrainResult; resume: continue the run in request.out_dir.
+RunFn = Callable[[TrainRequest, Sequence[FitCallback], bool], TrainResult]
 
 
 @dataclass(frozen=True)
@@ -166,7 +81,7 @@ class Method:
         summary: one line for ``--help`` and errors.
         data_kinds: store kinds read by default (``workspace.latest_store(task, kind)``).
         needs_base: needs a base checkpoint (default ``workspace.latest_model(task, "base")``).
-        run: ``run(request, callbacks) -> TrainResult``.
+        run: ``run(request, callbacks, resume) -> TrainResult``.
         implemented: ``False`` for a registered placeholder (refused before inputs resolve).
     """
 
@@ -257,7 +172,7 @@ def train(
             raise FileExistsError(f"{out} exists and is not empty; pass --resume to continue it")
     out.mkdir(parents=True, exist_ok=True)
     f.write_text(json.dumps(request.to_json(), indent=2) + "\n")
-    return m.run(replace(request, options={**request.options, "_resume": resume}), callbacks)
+    return m.run(request, callbacks, resume)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,6 +228,7 @@ def _diffusion_run(
     modes: frozenset[str],
     from_base: bool,
     kl: bool,
+    resume: bool,
 ) -> TrainResult:
     import torch
 
@@ -440,7 +356,7 @@ def _diffusion_run(
         save_model=save_model,
         loss_fn=loss_fn,
         callbacks=callbacks,
-        resume=bool(request.options.get("_resume")),
+        resume=resume,
     )
     return TrainResult(
         method=request.method,
@@ -489,7 +405,7 @@ def _not_yet_message(name: str) -> str:
 
 
 def _not_yet(name: str) -> RunFn:
-    def run(request: TrainRequest, callbacks: Sequence[FitCallback]) -> TrainResult:
+    def run(request: TrainRequest, callbacks: Sequence[FitCallback], resume: bool) -> TrainResult:
         raise MethodNotImplementedError(_not_yet_message(name))
 
     return run
@@ -501,7 +417,9 @@ register_method(
         "diffusion policy from scratch on expert demos",
         ("demos",),
         False,
-        lambda r, cb: _diffusion_run(r, cb, modes=frozenset({"expert"}), from_base=False, kl=False),
+        lambda r, cb, resume: _diffusion_run(
+            r, cb, modes=frozenset({"expert"}), from_base=False, kl=False, resume=resume
+        ),
     )
 )
 register_method(
@@ -510,7 +428,9 @@ register_method(
         "diffusion policy from scratch on demos + corrections (corrected robot pose labels)",
         ("demos", "corrections"),
         False,
-        lambda r, cb: _diffusion_run(r, cb, modes=_ALL_TRAINING_MODES, from_base=False, kl=False),
+        lambda r, cb, resume: _diffusion_run(
+            r, cb, modes=_ALL_TRAINING_MODES, from_base=False, kl=False, resume=resume
+        ),
     )
 )
 register_method(
@@ -519,7 +439,9 @@ register_method(
         "finetune the base policy on corrections only, observation encoder frozen",
         ("corrections",),
         True,
-        lambda r, cb: _diffusion_run(r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=False),
+        lambda r, cb, resume: _diffusion_run(
+            r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=False, resume=resume
+        ),
     )
 )
 register_method(
@@ -528,15 +450,11 @@ register_method(
         "finetune with an L2 penalty toward the base policy's noise predictions (DPOK)",
         ("corrections",),
         True,
-        lambda r, cb: _diffusion_run(r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=True),
+        lambda r, cb, resume: _diffusion_run(
+            r, cb, modes=_CORRECTION_DATA_MODES, from_base=True, kl=True, resume=resume
+        ),
     )
 )
-
-
-def _residual_run(request: TrainRequest, callbacks: Sequence[FitCallback]) -> TrainResult:
-    from crdagger.training.residual import run_residual_method
-
-    return run_residual_method(request, callbacks)
 
 
 register_method(
@@ -545,7 +463,7 @@ register_method(
         "the compliant residual policy: force in, wrench out, on corrections only (the paper's)",
         ("corrections",),
         True,
-        _residual_run,
+        run_residual_method,
     )
 )
 register_method(
@@ -554,6 +472,6 @@ register_method(
         "the residual policy without force in or out (the paper's ablation)",
         ("corrections",),
         True,
-        _residual_run,
+        run_residual_method,
     )
 )
