@@ -38,6 +38,7 @@ def collect(
     cases: Annotated[str | None, typer.Option("--cases", help="train (fresh training cases), deploy (fresh cases from the test distribution) or test (the fixed test list). Default: train for expert demos, deploy for corrections and rollouts.")] = None,
     case_seed: Annotated[int | None, typer.Option("--case-seed", help="With --cases test: a fresh test list drawn with this seed.")] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
+    inject_faults: Annotated[str | None, typer.Option("--inject-faults", help="Test faults of the simulated arm, as KEY:VALUE,...: nan, spike, dropout (probability per 2 ms step of a NaN, a spike-n (150 N) spike or a stale wrist F/T reading), jitter-ms (extra command latency, uniform), seed. E.g. nan:0.001,spike:0.002,dropout:0.01,jitter-ms:4,seed:1. Faulted episodes are stored flagged; training skips them.")] = None,
     json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
 ) -> None:
     """Collect episodes (demos, rollouts or corrections) into an episode store."""
@@ -50,6 +51,14 @@ def collect(
         fail(f"unknown --cases {cases!r}; valid: {', '.join(CASE_SETS)}")
     if episodes < 1:
         fail(f"--episodes must be >= 1, got {episodes}")
+    faults = None
+    if inject_faults is not None:
+        from crdagger.sim.robot import FaultInjection
+
+        try:
+            faults = FaultInjection.parse(inject_faults)
+        except ValueError as e:
+            fail(f"--inject-faults {inject_faults!r}: {e}")
     task = task or workspace.default_task()
     try:
         t = get_task(task)
@@ -57,7 +66,7 @@ def collect(
         fail(str(e.args[0]))
     pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
     out = out or workspace.new_store_path(t.name, KIND[mode])
-    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json)
+    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults)
     if json:
         print_json(payload)
         return
@@ -72,19 +81,22 @@ def collect(
     extra = f", {sum(summary.corrections)} corrections" if mode in ("delta", "takeover") else ""
     if mode == "offline":
         extra = f", {summary.failures_found} failures in {summary.rollouts_observed} observed rollouts"
+    if payload["faulted"]:
+        extra += f", {payload['faulted']} faulted (stored flagged; see `crdagger data info`)"
     console.print(f"{len(ids)} episodes in {summary.wall_s:.1f} s{extra} → {out}")
 
 
-def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json):
+def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults=None):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from crdagger.data.errors import StoreError
     from crdagger.data.store import EpisodeStore
     from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.runtime.episode import RuntimeConfig
     from crdagger.tracking import get_tracker
 
     try:
-        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode)
+        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode, runtime=RuntimeConfig(faults=faults))
     except ValueError as e:
         fail(str(e))
     params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed}
@@ -118,8 +130,15 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
         mlrun.log_output("dataset", str(out), digest=EpisodeStore.open(out).digest())
     payload = {
         "task": t.name, "mode": mode, "policy": cfg.spec.label, "cases": cfg.cases, "episodes": len(ids), "store": str(out),
-        "episode_ids": ids, "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,
+        "episode_ids": ids, "faulted": _count_faulted(out, ids), "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,
         "rollouts_observed": summary.rollouts_observed, "failures_found": summary.failures_found,
         "stages": {s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]} for s, (k, n, lo, hi) in rates.items()},
     }
     return summary, ids, payload
+
+
+def _count_faulted(out, ids) -> int:
+    from crdagger.data.store import EpisodeStore
+
+    store = EpisodeStore.open(out)
+    return sum(store.meta(i).fault is not None for i in ids)

@@ -23,6 +23,17 @@ def _human_bytes(n: int) -> str:
     return str(n)
 
 
+def _print_faulted(faulted: dict) -> None:
+    if not faulted:
+        return
+    console.print(
+        f"[yellow]{len(faulted)} faulted episode(s)[/] (collected under a sensor or controller "
+        "fault; training skips them):"
+    )
+    for i, reason in faulted.items():
+        console.print(f"  episode {i}: {reason}", markup=False, highlight=False)
+
+
 @app.command("info")
 def info_cmd(store: StoreArg, json: Json = False) -> None:
     """Episodes, streams (rows, estimated rates, sizes), modes and success of a store."""
@@ -48,6 +59,7 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         console.print(
             f"[red]corrupt episodes:[/] {info['corrupt_episodes']} (run `crdagger data validate`)"
         )
+    _print_faulted(info["faulted_episodes"])
     table = Table(title="streams")
     for col in ("stream", "episodes", "rows", "rate [Hz]", "size"):
         table.add_column(col, justify="left" if col == "stream" else "right")
@@ -104,7 +116,9 @@ def validate_cmd(
         print_json(report.to_json())
     else:
         for note in report.notes:
-            console.print(f"[dim]note:[/] {note}")
+            console.print(f"note: {note}", markup=False, highlight=False)
+        for i, reason in report.faulted.items():
+            console.print(f"faulted: episode {i}: {reason}", markup=False, highlight=False)
         if report.ok:
             console.print(f"[green]ok[/] {report.path}: {report.episodes} episodes")
         else:

@@ -1,4 +1,4 @@
-"""A summary of a store: episodes, streams with their rates and sizes, modes, success."""
+"""A summary of a store: episodes, streams with their rates and sizes, modes, success, faults."""
 
 from __future__ import annotations
 
@@ -91,6 +91,10 @@ def store_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         "schema_version": store.attrs["crdagger_schema_version"],
         "episodes": len(store),
         "corrupt_episodes": list(table.attrs["corrupt"]),
+        # episode (as a string: JSON keys) -> why it is faulted; training skips these.
+        "faulted_episodes": {
+            str(i): store.meta(i).fault for i in ids if store.meta(i).fault is not None
+        },
         "obs_width": store.obs_width,
         "duration_s_total": float(table["duration_s"].sum()) if n else 0.0,
         "modes": {str(k): int(v) for k, v in modes.items()},

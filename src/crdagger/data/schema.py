@@ -289,6 +289,10 @@ class EpisodeMeta:
         stage_results: ordered stage name -> reached.
         wall_time_s: wall-clock time the episode took to collect [s].
         whole_episode_correction: the whole episode counts as correction (Appendix strategy 2).
+        fault: why the episode is not clean data, or ``None``: a sensor fault during collection
+            (non-finite samples masked, F/T spikes; counts in ``extra["sensor_faults"]``) or a
+            controller fault (it held the robot). Faulted episodes are stored so they can be
+            seen and counted; training skips them unless asked to include them.
         extra: free-form JSON (collector versions, human-model parameters, lineage).
     """
 
@@ -301,6 +305,7 @@ class EpisodeMeta:
     stage_results: dict[str, bool] = field(default_factory=dict)
     wall_time_s: float | None = None
     whole_episode_correction: bool | None = None
+    fault: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -342,7 +347,13 @@ class EpisodeMeta:
             if not math.isfinite(w) or w < 0:
                 raise ValueError(f"wall_time_s must be finite and >= 0, got {self.wall_time_s}")
             object.__setattr__(self, "wall_time_s", w)
+        if self.fault is not None and (not isinstance(self.fault, str) or not self.fault):
+            raise ValueError(f"fault must be a non-empty string or None, got {self.fault!r}")
         _check_json(self.extra, "extra")
+
+    @property
+    def faulted(self) -> bool:
+        return self.fault is not None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -355,12 +366,17 @@ class EpisodeMeta:
             "stage_results": dict(self.stage_results),
             "wall_time_s": self.wall_time_s,
             "whole_episode_correction": self.whole_episode_correction,
+            "fault": self.fault,
             "extra": self.extra,
         }
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> EpisodeMeta:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        if "fault" not in d:
+            # Written before schema 2: the only fault recorded then was the controller's.
+            controller = (d.get("extra") or {}).get("fault")
+            known["fault"] = f"controller fault: {controller}" if controller else None
         return cls(**known)
 
 

@@ -237,7 +237,17 @@ class EpisodeStore:
             root.create_group(
                 STAGING_DIR, attributes={"note": "episodes being written; never read this"}
             )
-            os.rename(tmp, path)
+            try:
+                os.rename(tmp, path)
+            except OSError as e:
+                if e.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                    raise
+                # Another process created the store between our check and our rename: use
+                # theirs, as if it had existed (its writer lock then says who is writing).
+                shutil.rmtree(tmp, ignore_errors=True)
+                if not exist_ok:
+                    raise StoreError(f"{path} already exists; refusing to overwrite it") from None
+                return cls.create(path, task, exist_ok=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

@@ -14,6 +14,7 @@ import numpy as np
 
 from crdagger.data.episode import bad_quaternion_row, stream_spec
 from crdagger.data.errors import EpisodeCorruptError, StoreError
+from crdagger.data.faults import find_spikes
 from crdagger.data.schema import LABEL_SPEC, LABEL_STREAM, STREAMS, StreamSpec
 from crdagger.data.store import (
     EPISODES_DIR,
@@ -62,6 +63,9 @@ class ValidationReport:
     episodes: int = 0
     problems: list[Problem] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    faulted: dict[int, str] = field(default_factory=dict)
+    """Episodes collected under a sensor or controller fault -> why (sound data, but training
+    skips them by default); not problems."""
 
     @property
     def ok(self) -> bool:
@@ -79,6 +83,7 @@ class ValidationReport:
             "bad_episodes": self.bad_episodes,
             "problems": [p.to_json() for p in self.problems],
             "notes": self.notes,
+            "faulted": {str(i): r for i, r in self.faulted.items()},
         }
 
 
@@ -90,7 +95,7 @@ def _problem_from(e: EpisodeCorruptError) -> Problem:
 
 def _check_stream(
     store: EpisodeStore, i: int, spec: StreamSpec, deep: bool, out: list[Problem]
-) -> None:
+) -> dict[str, np.ndarray] | None:
     name = spec.name
     width = store.obs_width
     for f in spec.all_fields:
@@ -123,9 +128,9 @@ def _check_stream(
                     store._check_chunks(arr, arr_dir, 0, n, 1, i, name, f)
     except EpisodeCorruptError as e:
         out.append(_problem_from(e))
-        return
+        return None
     if data is None:
-        return
+        return None
     t = data["t"]
     if len(t):
         d = np.diff(t)
@@ -151,6 +156,19 @@ def _check_stream(
             bad = bad_quaternion_row(x)
             if bad is not None:
                 out.append(Problem(f"quaternion at row {bad[0]} has norm {bad[1]:.3g}", i, name, f))
+    return data
+
+
+def _check_spikes(
+    store: EpisodeStore, i: int, robot: dict[str, np.ndarray], report: ValidationReport
+) -> None:
+    # Collectors flag the spikes they find; an older collector did not, so look again.
+    rows = find_spikes(robot["wrench_wrist"])
+    if len(rows) and store.meta(i).fault is None:
+        report.notes.append(
+            f"episode {i}: {len(rows)} F/T spike(s) in robot.wrench_wrist (first at row "
+            f"{int(rows[0])}) but the episode is not flagged as faulted; training will use it"
+        )
 
 
 def _some(ids: list[int], k: int = 10) -> str:
@@ -206,7 +224,15 @@ def validate_store(path: str | os.PathLike[str], deep: bool = True) -> Validatio
                     Problem("stream is recorded but its group is missing", i, name)
                 )
                 continue
-            _check_stream(store, i, stream_spec(name), deep, report.problems)
+            data = _check_stream(store, i, stream_spec(name), deep, report.problems)
+            if name == "robot" and data is not None:
+                _check_spikes(store, i, data, report)
+        try:
+            fault = store.meta(i).fault
+        except StoreError:
+            fault = None  # unreadable metadata is already a problem
+        if fault is not None:
+            report.faulted[i] = fault
         on_disk = {e.name for e in os.scandir(ep_dir) if e.is_dir()}
         for extra in sorted(on_disk - set(recorded)):
             report.notes.append(f"episode {i}: directory {extra!r} is not a recorded stream")

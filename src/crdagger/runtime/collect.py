@@ -49,7 +49,10 @@ class CollectConfig:
     case_seed: with ``cases="test"``, draw a fresh list from the test distribution.
     whole_episode: with ``delta``, this many episodes are corrected throughout.
     max_rollouts: ``offline``: at most this many observation rollouts to find failures.
-    runtime: loop settings.
+    first_episode: episodes already in the store being appended to. Case and episode-seed
+        draws for an append come from ``(seed, first_episode)``, so appending with the same
+        seed does not repeat the store's cases; 0 (a new store) keeps the draws of ``seed``.
+    runtime: loop settings (``runtime.faults`` injects sensor faults).
     """
 
     mode: str = "expert"
@@ -61,6 +64,7 @@ class CollectConfig:
     case_seed: int | None = None
     whole_episode: int = 0
     max_rollouts: int | None = None
+    first_episode: int = 0
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self):
@@ -76,6 +80,8 @@ class CollectConfig:
             raise ValueError(f"whole_episode must be in [0, episodes], got {self.whole_episode}")
         if self.whole_episode and self.mode != "delta":
             raise ValueError("whole-episode corrections are a delta-mode option")
+        if self.first_episode < 0:
+            raise ValueError(f"first_episode must be >= 0, got {self.first_episode}")
         spec = PolicySpec(self.policy, self.residual)  # validates the policy in every mode
         self.spec = PolicySpec("expert") if self.mode == "expert" else spec
 
@@ -105,12 +111,14 @@ class CollectSummary:
 
 
 def plan_cases(task: Task, cfg: CollectConfig, n: int | None = None) -> list[tuple[Case, int]]:
-    """``(case, episode seed)`` for every episode, fixed by ``cfg.seed``."""
+    """``(case, episode seed)`` for every episode, fixed by ``cfg.seed`` and
+    ``cfg.first_episode``."""
     n = cfg.episodes if n is None else n
-    rng = np.random.default_rng(cfg.seed)
+    first = cfg.first_episode
+    rng = np.random.default_rng(cfg.seed if first == 0 else [cfg.seed, first])
     if cfg.cases == "test":
         tc = task.test_cases(case_seed=cfg.case_seed)
-        cases = [tc[i % len(tc)] for i in range(n)]
+        cases = [tc[(first + i) % len(tc)] for i in range(n)]
     elif cfg.cases == "deploy":
         cases = task.deployment_cases(n, rng)
     else:
@@ -166,7 +174,9 @@ def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, i
     n = cfg.max_rollouts or 2 * cfg.episodes
     failed: list[tuple[Case, int]] = []
     for j, (case, seed) in enumerate(plan_cases(task, cfg, n)):
-        rec = run_episode(task, case, factory(case, seed), seed=seed, config=cfg.runtime, mode="none")
+        rec = run_episode(
+            task, case, factory(case, seed), seed=seed, config=cfg.runtime, mode="none"
+        )
         summary.rollouts_observed += 1
         if on_rollout is not None:
             on_rollout(j, rec)
@@ -176,8 +186,12 @@ def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, i
             break
     summary.failures_found = len(failed)
     if not failed:
-        raise RuntimeError(f"the policy succeeded in all {summary.rollouts_observed} observed rollouts: no failures to re-demonstrate")
-    rng = np.random.default_rng([cfg.seed, 1])
+        raise RuntimeError(
+            f"the policy succeeded in all {summary.rollouts_observed} observed rollouts: no failures to re-demonstrate"
+        )
+    rng = np.random.default_rng(
+        [cfg.seed, 1] if cfg.first_episode == 0 else [cfg.seed, 1, cfg.first_episode]
+    )
     return [(failed[i % len(failed)][0], int(rng.integers(2**31))) for i in range(cfg.episodes)]
 
 
@@ -189,12 +203,15 @@ def collect_to_store(
 ) -> tuple[CollectSummary, list[int]]:
     """:func:`collect` into an episode store (created, or appended to if it exists for the
     same task); each episode is committed as it finishes. Returns the summary and the new
-    episode ids."""
+    episode ids. An append draws new cases (``cfg.first_episode`` is set from the store)."""
+    from dataclasses import replace
+
     from crdagger.data.store import EpisodeStore
 
     store = EpisodeStore.create(path, task.name, exist_ok=True)
     ids: list[int] = []
     with store.writer() as writer:
+        cfg = replace(cfg, first_episode=len(store))
 
         def write(i: int, rec: EpisodeRecording) -> None:
             ids.append(writer.append(rec.to_episode()))

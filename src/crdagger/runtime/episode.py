@@ -34,15 +34,24 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control import AdmittanceConfig, AdmittanceController
-from crdagger.sim.robot import ServoConfig
+from crdagger.sim.robot import FaultInjection, ServoConfig
 from crdagger.sim.tasks.base import Case, Policy, Task, TaskPhysics
 
 
 class Human(Protocol):
     """A (simulated) human at the handle: returns the wrench ``(6,)`` [N, N·m] in world axes to
-    apply this tick and whether the correction button is held."""
+    apply this tick and whether the correction button is held.
+
+    ``mode`` is the correction mode (``delta``, ``takeover``, ``whole-episode``);
+    ``observe_reference`` tells the human where the policy wants the robot each tick;
+    ``corrections`` lists the corrections made in the episode (for the metadata)."""
+
+    mode: str
+    corrections: list[dict]
 
     def reset(self, physics: TaskPhysics) -> None: ...
+
+    def observe_reference(self, T_ref: np.ndarray) -> None: ...
 
     def act(self, t_s: float, physics: TaskPhysics) -> tuple[np.ndarray, bool]: ...
 
@@ -59,6 +68,8 @@ class RuntimeConfig:
         servo: the simulated arm's latency/lag.
         admittance: controller gains (paper defaults).
         check_health: record the deepest penetration (sampled at the stage rate).
+        faults: faults the simulated arm injects (F/T NaN, spikes, dropouts, latency jitter),
+            for testing what collection does with them; ``None`` (the default) injects none.
     """
 
     obs_rate_hz: float | None = None
@@ -68,6 +79,7 @@ class RuntimeConfig:
     servo: ServoConfig = field(default_factory=ServoConfig)
     admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
     check_health: bool = True
+    faults: FaultInjection | None = None
 
     def __post_init__(self):
         for name in ("obs_rate_hz", "duration_s"):
@@ -86,7 +98,11 @@ class EpisodeRecording:
 
     ``meta`` keys: task, case (the case's fields), case_index, seed, mode, stage_results,
     success, wall_time_s, sim_time_s, fault (controller fault or None), health, obs_fields,
-    servo (latency/lag the arm ran with).
+    servo (latency/lag the arm ran with), and with fault injection inject_faults (the spec)
+    and injected_faults (what was injected).
+
+    ``streams`` are as measured: a faulty sensor's NaN stays NaN here; :meth:`to_episode`
+    masks it for the store and flags the episode.
     """
 
     streams: dict[str, dict[str, np.ndarray]]
@@ -126,11 +142,35 @@ class EpisodeRecording:
         return cls(streams=streams, meta=meta)
 
     def to_episode(self, policy: str = ""):
-        """Convert to the episode store's :class:`crdagger.data.episode.Episode`."""
+        """Convert to the episode store's :class:`crdagger.data.episode.Episode`.
+
+        Non-finite sensor samples are masked (last finite value held) and counted, F/T spikes
+        found, and the episode's ``fault`` says why (with a controller fault, if any), so a
+        faulty reading is stored as a flagged episode rather than ending the collection
+        (:mod:`crdagger.data.faults` says why stored, not dropped)."""
         from crdagger.data.episode import Episode
+        from crdagger.data.faults import clean_streams, fault_reason
         from crdagger.data.schema import EpisodeMeta
 
         m = self.meta
+        streams, found = clean_streams(self.streams)
+        extra = {
+            k: m[k]
+            for k in (
+                "case",
+                "sim_time_s",
+                "fault",
+                "health",
+                "obs_fields",
+                "servo",
+                "corrections",
+                "inject_faults",
+                "injected_faults",
+            )
+            if k in m
+        }
+        if found["nonfinite"] or found["spikes"]:
+            extra["sensor_faults"] = found
         meta = EpisodeMeta(
             task=m["task"],
             correction_mode=m["mode"],
@@ -143,13 +183,10 @@ class EpisodeRecording:
             stage_results=m["stage_results"],
             wall_time_s=m["wall_time_s"],
             whole_episode_correction=m.get("whole_episode_correction"),
-            extra={
-                k: m[k]
-                for k in ("case", "sim_time_s", "fault", "health", "obs_fields", "servo", "corrections")
-                if k in m
-            },
+            fault=fault_reason(found, m.get("fault")),
+            extra=extra,
         )
-        return Episode(meta=meta, streams=self.streams)
+        return Episode(meta=meta, streams=streams)
 
 
 def _json(x):
@@ -188,6 +225,7 @@ def run_episode(
         physics = task.make_physics(case, servo=cfg.servo)
     task.reset(physics, rng)
     robot = physics.robot
+    robot.set_faults(cfg.faults, seed)
     dt = robot.dt_s
     duration = cfg.duration_s or task.config.duration_s
     obs_rate = cfg.obs_rate_hz or task.config.obs_rate_hz
@@ -217,7 +255,7 @@ def run_episode(
     btn_s: list[int] = []
     button = False
 
-    takeover = human is not None and getattr(human, "mode", "delta") == "takeover"
+    takeover = human is not None and human.mode == "takeover"
     data, model = physics.data, physics.model
     tcp = physics.robot._tcp
     max_pen = 0.0
@@ -235,8 +273,7 @@ def run_episode(
             k_obs += 1
         T_ref, w_ref = _references(policy, t, physics, obs)
         if human is not None:
-            if hasattr(human, "observe_reference"):
-                human.observe_reference(T_ref)
+            human.observe_reference(T_ref)
             wh, pressed = human.act(t, physics)
             robot.apply_human_wrench(wh)
             if pressed != button:
@@ -247,9 +284,9 @@ def run_episode(
                     # HG-DAgger as the paper implemented it: clear the policy's command buffer
                     # and zero the stiffness while the button is held; resume on release.
                     ctrl.set_jogging(pressed)
-                    if pressed and hasattr(policy, "clear_commands"):
+                    if pressed:
                         policy.clear_commands()
-                    elif not pressed and hasattr(policy, "resume"):
+                    else:
                         policy.resume(t)
         w = robot.wrist_wrench()
         T_cmd = ctrl.step(T_ref, w, w_ref if w_ref is not None else zero6)
@@ -307,8 +344,7 @@ def run_episode(
         "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
         "buttons": {"t": np.asarray(btn_t, dtype=float), "state": np.asarray(btn_s, dtype=np.int8)},
     }
-    if hasattr(policy, "streams"):  # the policy stack records its base plans and residual outputs
-        streams.update(policy.streams())
+    streams.update(policy.streams())  # the policy stack's base plans and residual outputs
     warnings = {
         str(mujoco.mjtWarning(i).name): int(data.warning[i].number)
         for i in range(len(data.warning))
@@ -333,9 +369,12 @@ def run_episode(
         "obs_fields": [list(f) for f in task.obs_fields],
         # Replay re-simulates from pose_cmd: it needs the servo model the episode ran with.
         "servo": {"latency_s": cfg.servo.latency_s, "lag_s": cfg.servo.lag_s},
-        "whole_episode_correction": bool(human is not None and getattr(human, "mode", "") == "whole-episode"),
-        "corrections": list(getattr(human, "corrections", [])) if human is not None else [],
+        "whole_episode_correction": bool(human is not None and human.mode == "whole-episode"),
+        "corrections": list(human.corrections) if human is not None else [],
     }
+    if cfg.faults is not None:
+        meta["inject_faults"] = cfg.faults.to_spec()
+        meta["injected_faults"] = dict(robot.fault_counts)
     del model
     return EpisodeRecording(streams=streams, meta=meta)
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control import TimedPoseBuffer
+from crdagger.sim.tasks.base import Policy
 
 
 @dataclass
@@ -74,7 +75,7 @@ class ResidualModel(Protocol):
         ...
 
 
-class PolicyStack:
+class PolicyStack(Policy):
     """A :class:`~crdagger.sim.tasks.base.Policy` made of a base policy (and a residual).
 
     ``base`` is a :class:`~crdagger.policies.base.BasePolicy`; ``residual`` optional.

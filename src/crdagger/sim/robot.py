@@ -12,6 +12,10 @@ Wrenches are returned as the *external* wrench acting on the tool, gravity compe
 TCP frame about the TCP (the frame the admittance law uses): ``wrist`` = contact + human,
 ``handle`` = human alone (a second sensor in the handle, as on the real interface), so
 ``contact = wrist - handle``.
+
+:class:`FaultInjection` (off by default; ``crdagger collect --inject-faults``) makes the arm
+misbehave the way real ones do — NaN, spiking or dropped wrist F/T readings and jittering
+command latency — so what collection and the store do with faulted episodes can be tested.
 """
 
 from __future__ import annotations
@@ -40,6 +44,83 @@ class Robot(Protocol):
     def tcp_pose(self) -> np.ndarray: ...
     def tcp_twist(self) -> np.ndarray: ...
     def wrist_wrench(self) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """Faults the simulated arm injects, for testing (rates are probabilities per 2 ms step).
+
+    Spec (``parse``/``to_spec``): comma-separated ``KEY:VALUE``, e.g.
+    ``nan:0.01,spike:0.02,dropout:0.01,jitter-ms:4,seed:7``; keys not given are 0 (spike-n 150).
+
+    Attributes:
+        nan_rate (``nan``): the wrist F/T reading is NaN (a driver handing up a bad packet; the
+            admittance controller then holds the robot for the rest of the episode).
+        spike_rate (``spike``): ``spike_n`` is added to one random force axis with a random
+            sign, for that one reading (below the controller's 300 N limit, so it acts on it).
+        spike_n (``spike-n``): spike size [N].
+        dropout_rate (``dropout``): the reading is the previous one again (a dropped packet).
+        jitter_ms (``jitter-ms``): each command's latency grows by a uniform draw from
+            ``[0, jitter_ms]`` ms, whole control periods (commands never overtake each other).
+        seed (``seed``): seeds the draws, together with the episode's seed.
+    """
+
+    nan_rate: float = 0.0
+    spike_rate: float = 0.0
+    spike_n: float = 150.0
+    dropout_rate: float = 0.0
+    jitter_ms: float = 0.0
+    seed: int = 0
+
+    _KEYS = {
+        "nan": "nan_rate",
+        "spike": "spike_rate",
+        "spike-n": "spike_n",
+        "dropout": "dropout_rate",
+        "jitter-ms": "jitter_ms",
+        "seed": "seed",
+    }
+
+    def __post_init__(self):
+        for key, name in self._KEYS.items():
+            v = getattr(self, name)
+            if name.endswith("_rate") and not (0.0 <= v <= 1.0):
+                raise ValueError(f"{key} must be in [0, 1] (a probability per step), got {v}")
+        if not (math.isfinite(self.spike_n) and self.spike_n > 0):
+            raise ValueError(f"spike-n must be > 0 N, got {self.spike_n}")
+        if not (math.isfinite(self.jitter_ms) and 0 <= self.jitter_ms <= 1000):
+            raise ValueError(f"jitter-ms must be in [0, 1000], got {self.jitter_ms}")
+
+    @classmethod
+    def parse(cls, spec: str) -> FaultInjection:
+        """From ``"nan:0.01,spike:0.02,..."`` (raises ``ValueError`` naming the bad part)."""
+        if not spec.strip():
+            raise ValueError("the fault spec is empty; e.g. nan:0.01,spike:0.02,jitter-ms:4")
+        kw: dict[str, float | int] = {}
+        for part in spec.split(","):
+            key, sep, value = part.strip().partition(":")
+            if not sep:
+                raise ValueError(f"{part!r} is not KEY:VALUE (keys: {', '.join(cls._KEYS)})")
+            if key not in cls._KEYS:
+                raise ValueError(f"unknown fault {key!r}; keys: {', '.join(cls._KEYS)}")
+            name = cls._KEYS[key]
+            if name in kw:
+                raise ValueError(f"{key!r} is given twice")
+            try:
+                kw[name] = int(value) if key == "seed" else float(value)
+            except ValueError:
+                raise ValueError(f"{key}: {value!r} is not a number") from None
+        return cls(**kw)  # type: ignore[arg-type]
+
+    def to_spec(self) -> str:
+        """The non-default settings as a spec (``parse(to_spec())`` gives this back)."""
+        default = FaultInjection()
+        parts = []
+        for key, name in self._KEYS.items():
+            v = getattr(self, name)
+            if v != getattr(default, name):
+                parts.append(f"{key}:{v:g}" if isinstance(v, float) else f"{key}:{v}")
+        return ",".join(parts) or "none"
 
 
 @dataclass
@@ -119,6 +200,21 @@ class SimRobot:
         self._last_cmd = T_w_tcp.copy()
         self._human_world = np.zeros(6)
         self._vel6 = np.zeros(6)
+        self._steps = 0
+        self._last_release = 0
+        self.set_faults(None)
+
+    def set_faults(self, faults: FaultInjection | None, seed: int = 0) -> None:
+        """Inject ``faults`` from now on (``None``: none), drawn from ``(faults.seed, seed)``.
+        ``fault_counts`` counts what was injected (ground truth, for the episode metadata)."""
+        self.faults = faults
+        self._fault_rng = np.random.default_rng([faults.seed, seed]) if faults else None
+        self._jitter_steps = (
+            int(round(faults.jitter_ms / 1000.0 / self.dt_s)) if faults is not None else 0
+        )
+        self._wrist_at = -1
+        self._wrist_last = np.zeros(6)
+        self.fault_counts = {"nan": 0, "spike": 0, "dropout": 0, "jittered": 0}
 
     # -- frames --------------------------------------------------------------------------
     def _body_pose(self, bid: int) -> np.ndarray:
@@ -164,6 +260,7 @@ class SimRobot:
         self.data.ctrl[self._act] = q
         self._q_target = q
         self._queue.clear()
+        self._steps = self._last_release = 0
         self._servo_T = T_world_tcp.copy()
         self._last_cmd = T_world_tcp.copy()
         self._human_world[:] = 0.0
@@ -174,7 +271,9 @@ class SimRobot:
         """Send the TCP pose command for the coming control period (copied)."""
         self._last_cmd = np.array(T_world_tcp, dtype=float)
 
-    def apply_human_wrench(self, wrench_world: np.ndarray, about_world: np.ndarray | None = None) -> None:
+    def apply_human_wrench(
+        self, wrench_world: np.ndarray, about_world: np.ndarray | None = None
+    ) -> None:
         """The human's push on the handle: ``(6,)`` [N, N·m] in world axes, about the point
         ``about_world`` (default: the handle's centre of mass). It stays applied until changed.
         ``about_world = robot.tcp_pose()[:3, 3]`` applies a pure wrench at the TCP."""
@@ -189,9 +288,20 @@ class SimRobot:
 
     def step(self) -> None:
         """One control period: latency FIFO, first-order lag, then physics substeps."""
-        self._queue.append(self._last_cmd)
-        if len(self._queue) > self._delay_steps:
-            target = self._queue.popleft()
+        # Each command is released `latency` periods after it was sent (plus injected jitter,
+        # never before an earlier command); the servo acts on the newest one released.
+        release = self._steps + self._delay_steps
+        if self._jitter_steps:
+            extra = int(self._fault_rng.integers(0, self._jitter_steps + 1))
+            self.fault_counts["jittered"] += extra > 0
+            release = max(release + extra, self._last_release)
+        self._last_release = release
+        self._queue.append((release, self._last_cmd))
+        target = None
+        while self._queue and self._queue[0][0] <= self._steps:
+            target = self._queue.popleft()[1]
+        self._steps += 1
+        if target is not None:
             lag = self.servo.lag_s
             a = 1.0 if lag <= 0 else self.dt_s / (lag + self.dt_s)
             S = self._servo_T
@@ -224,7 +334,9 @@ class SimRobot:
         )
         return np.concatenate((self._vel6[3:], self._vel6[:3]))
 
-    def _external(self, f_adr: int, t_adr: int, site: int, mass: float, W: np.ndarray) -> np.ndarray:
+    def _external(
+        self, f_adr: int, t_adr: int, site: int, mass: float, W: np.ndarray
+    ) -> np.ndarray:
         d = self.data
         R = d.site_xmat[site].reshape(3, 3)
         mg = mass * (R.T @ self._g)  # the subtree's weight in the site frame
@@ -241,11 +353,34 @@ class SimRobot:
 
     def wrist_wrench(self) -> np.ndarray:
         """External wrench on the tool (contact + human) ``(6,)``, TCP frame, about the TCP."""
-        return self._external(self._wf, self._wt, self._wrist_site, self._m_wrist, self._W_tcp_wrist)
+        w = self._external(self._wf, self._wt, self._wrist_site, self._m_wrist, self._W_tcp_wrist)
+        return w if self.faults is None else self._faulty(w)
+
+    def _faulty(self, w: np.ndarray) -> np.ndarray:
+        # One draw per control period: every reader within a period sees the same reading.
+        if self._wrist_at == self._steps:
+            return self._wrist_last.copy()
+        f, rng, counts = self.faults, self._fault_rng, self.fault_counts
+        u = rng.random(3)
+        if u[0] < f.dropout_rate and self._wrist_at >= 0:
+            counts["dropout"] += 1
+            w = self._wrist_last.copy()
+        elif u[1] < f.nan_rate:
+            counts["nan"] += 1
+            w = np.full(6, np.nan)
+        elif u[2] < f.spike_rate:
+            counts["spike"] += 1
+            w = w.copy()
+            w[int(rng.integers(3))] += f.spike_n * (1.0 if rng.random() < 0.5 else -1.0)
+        self._wrist_at = self._steps
+        self._wrist_last = w.copy()
+        return w
 
     def handle_wrench(self) -> np.ndarray:
         """The human's wrench alone ``(6,)``, TCP frame, about the TCP (the handle sensor)."""
-        return self._external(self._hf, self._ht, self._handle_site, self._m_handle, self._W_tcp_handle)
+        return self._external(
+            self._hf, self._ht, self._handle_site, self._m_handle, self._W_tcp_handle
+        )
 
     def applied_human_wrench(self) -> np.ndarray:
         """Ground truth of the human's push ``(6,)``, TCP frame, about the TCP (for analysis;

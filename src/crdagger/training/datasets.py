@@ -52,6 +52,7 @@ __all__ = [
     "obs_spec_of",
     "split_episodes",
     "store_identity",
+    "training_episodes",
 ]
 
 LABEL_COLUMNS = ("pose_ref", "pose_meas", "pose_cmd")
@@ -104,6 +105,15 @@ class EpisodeItem:
     source: EpisodeSource
     episode: int
     label: str
+
+
+def training_episodes(store: EpisodeSource, include_faulted: bool = False) -> list[int]:
+    """The episodes of ``store`` that training reads: all but those collected under a sensor
+    or controller fault (``meta.fault``; masked samples and spikes are not data to imitate),
+    unless ``include_faulted``."""
+    if include_faulted:
+        return list(store.episode_ids)
+    return [i for i in store.episode_ids if getattr(store.meta(i), "fault", None) is None]
 
 
 def label_column_for(mode: str, correction_label: str = "pose_meas") -> str | None:

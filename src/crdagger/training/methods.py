@@ -197,13 +197,21 @@ def _open_stores(request: TrainRequest) -> list[Any]:
     return stores
 
 
-def _select(stores: Sequence[Any], modes: frozenset[str], correction_label: str) -> list[list[Any]]:
-    """Episode items per group (demos, corrections), each to be split by episode separately."""
-    from crdagger.training.datasets import DEMO_MODES, EpisodeItem, label_column_for
+def _select(
+    stores: Sequence[Any], modes: frozenset[str], correction_label: str, include_faulted: bool = False
+) -> list[list[Any]]:
+    """Episode items per group (demos, corrections), each to be split by episode separately
+    (faulted episodes skipped unless ``include_faulted``)."""
+    from crdagger.training.datasets import (
+        DEMO_MODES,
+        EpisodeItem,
+        label_column_for,
+        training_episodes,
+    )
 
     demos, corrections = [], []
     for s in stores:
-        for i in s.episode_ids:
+        for i in training_episodes(s, include_faulted):
             mode = s.meta(i).correction_mode
             if mode not in modes:
                 continue

@@ -27,6 +27,7 @@ import torch
 
 from crdagger import geometry
 from crdagger.data.samplers import SamplerConfig, sample_weights
+from crdagger.training.datasets import training_episodes
 
 ROBOT_FIELDS = ("t", "pose_meas", "pose_ref", "wrench_contact")
 LABEL_FIELDS = ("delta_pose9", "wrench", "train")
@@ -47,6 +48,8 @@ class ResidualDataConfig:
     wrench_stride: int = 4
     pose_history_stride: int = 1
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    include_faulted: bool = False
+    """Also train on episodes collected under a sensor or controller fault (``meta.fault``)."""
 
 
 @dataclass
@@ -106,7 +109,7 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
         reference = (info.get("config") or {}).get("reference", "pose_ref")
         n_before = len(actions)
         used = []
-        for i in store.episode_ids:
+        for i in training_episodes(store, cfg.include_faulted):
             try:
                 lab = store.read(i, "labels", LABEL_FIELDS)
             except Exception:  # episodes added after decomposition have no labels

@@ -31,7 +31,7 @@ import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -92,21 +92,36 @@ class TaskPhysics:
         return T
 
 
-class Policy(Protocol):
-    """Anything the runtime can ask for references every control tick.
+class Policy(ABC):
+    """Base class of anything the runtime asks for references every control tick.
 
     ``act`` returns ``(T_ref, wrench_ref)``: the reference TCP pose ``(4, 4)`` in world and the
     target wrench ``(6,)`` [N, N·m] in the TCP frame (the wrench the tool should feel). ``done``
     turns true when the policy has finished (the runtime then lets physics settle and stops).
+
+    The other hooks are optional: the runtime calls them on every policy, and the defaults do
+    nothing (a scripted expert has no command buffer and records no streams of its own).
     """
 
-    done: bool
+    done: bool = False
 
-    def reset(self, physics: TaskPhysics) -> None: ...
+    def reset(self, physics: TaskPhysics) -> None:  # noqa: B027 (an optional hook: a no-op by default)
+        """Start of an episode."""
 
+    @abstractmethod
     def act(
         self, t_s: float, physics: TaskPhysics, obs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def clear_commands(self) -> None:  # noqa: B027 (an optional hook: a no-op by default)
+        """Take-over: the human pressed the button; drop the planned commands."""
+
+    def resume(self, t_s: float) -> None:  # noqa: B027 (an optional hook: a no-op by default)
+        """Take-over: the human let go at ``t_s`` [s]; continue from the current state."""
+
+    def streams(self) -> dict[str, dict[str, np.ndarray]]:
+        """Streams the policy recorded during the episode (e.g. base plans), to be stored."""
+        return {}
 
 
 @dataclass

@@ -63,6 +63,7 @@ from crdagger.sim.tasks import _script
 from crdagger.sim.tasks.base import (
     Case,
     EstimateSource,
+    Policy,
     StageHistory,
     Task,
     TaskConfig,
@@ -487,7 +488,7 @@ def _start_offset(rng: np.random.Generator) -> tuple[float, float, float]:
     return tuple(float(x) for x in rng.uniform([-0.02, -0.02, -0.01], [0.02, 0.02, 0.03]))
 
 
-class BookExpert:
+class BookExpert(Policy):
     """Scripted flip: look (0.3-0.6 s) → approach in front of the bottom book's near edge, 10°
     nose down, just above the shelf → slide under by 6 cm (reference 1 mm into the shelf so the
     tip stays on it) → rotate the stack about its far bottom edge to vertical (the kinematics of a

@@ -38,6 +38,7 @@ from crdagger.sim.tasks import _script
 from crdagger.sim.tasks.base import (
     Case,
     EstimateSource,
+    Policy,
     StageHistory,
     Task,
     TaskConfig,
@@ -322,7 +323,7 @@ class GearInsertTask(Task):
         return GearExpert(self, rng, source=source, use_force=use_force)
 
 
-class GearExpert:
+class GearExpert(Policy):
     """Scripted insertion, planned in the axis frame so an updating estimate moves it rigidly.
 
     Phases: approach to 15 mm above the tip (random speed, a lateral bump of ~3 mm) → hover at
