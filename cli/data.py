@@ -23,6 +23,12 @@ def _human_bytes(n: int) -> str:
     return str(n)
 
 
+def _num(x: float | None) -> str:
+    # Settings derived in floating point ("auto" look-ahead: seconds * 1000) carry noise like
+    # 51.99999999999427; a millisecond or a second setting never needs more than 3 decimals.
+    return "-" if x is None else f"{round(float(x), 3):g}"
+
+
 def _print_faulted(faulted: dict) -> None:
     if not faulted:
         return
@@ -85,7 +91,7 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         cfg = lab.get("config") or {}
         console.print(
             f"labels: run {lab['run']} ({cfg.get('strategy')}, look-ahead "
-            f"{cfg.get('lookahead_ms')} ms, wrench window {cfg.get('wrench_window_s')} s, "
+            f"{_num(cfg.get('lookahead_ms'))} ms, wrench window {_num(cfg.get('wrench_window_s'))} s, "
             f"reference {cfg.get('reference')}): {lab['episodes']} episodes, "
             f"{lab['warnings']} tracking warnings"
         )

@@ -189,3 +189,12 @@ def test_registered_in_main_app():
     main = pytest.importorskip("crdagger.cli.main")  # other groups may be mid-edit
     res = _ok(runner.invoke(main.app, ["--help"]))
     assert "decompose" in res.output and "data" in res.output
+
+
+def test_info_prints_label_settings_without_float_noise(make_store, decompose_app):
+    store = make_store(1)
+    # What `--lookahead-ms auto` gives: a lag estimate in seconds turned back into ms.
+    la = 0.052 * 1000.0 - 5.7e-12
+    _ok(runner.invoke(decompose_app, [str(store.path), "--lookahead-ms", repr(la)]))
+    text = " ".join(_ok(runner.invoke(data_cli.app, ["info", str(store.path)])).output.split())
+    assert "look-ahead 52 ms" in text and "wrench window 1 s" in text, text
