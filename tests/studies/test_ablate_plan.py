@@ -234,9 +234,12 @@ def test_retrain_trains_from_scratch_at_the_base_learning_rate():
     from crdagger.studies.pipeline import PipelineConfig
     from crdagger.training.fit import FitConfig
 
-    cfg = AblationConfig(study="update-method", retrain_epochs=7, finetune_epochs=3)
+    cfg = AblationConfig(
+        study="update-method", task="book-flip", retrain_epochs=7, finetune_epochs=3
+    )
     retrain, finetune = _fit(cfg, "retrain", 2), _fit(cfg, "finetune", 2)
-    assert (retrain.lr, retrain.epochs, retrain.seed) == (PipelineConfig.base_lr, 7, 2)
+    base_lr = PipelineConfig(task="book-flip").base_lr  # the task's measured base lr, 1e-3
+    assert (retrain.lr, retrain.epochs, retrain.seed) == (base_lr, 7, 2) and base_lr == 1e-3
     assert (finetune.lr, finetune.epochs) == (FitConfig.lr, 3)  # small steps from the base
 
 

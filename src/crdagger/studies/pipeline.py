@@ -8,7 +8,8 @@ a report directory) is recorded in ``data/pipelines/<task>-<stamp>/state.json`` 
 exists, so an interrupted pipeline resumes at the first unfinished step and nothing finished is
 redone. ``quick`` sizes finish in a few minutes on 2 cores; the default sizes are the paper's
 (150 demos, 50 corrections of which 15 whole-episode where the task uses that strategy, 20 test
-rollouts per arm).
+rollouts per arm) and the epochs measured for the task (``Task.training``; see
+:func:`resolve_pipeline_config` for how a spec and flags override them).
 """
 
 from __future__ import annotations
@@ -23,28 +24,56 @@ from crdagger.studies.state import StudyState
 STEPS = ("demos", "base", "eval-base", "corrections", "residual", "eval", "report")
 
 
+TRAINING_SIZES = ("demos", "base_epochs", "base_lr", "corrections", "residual_epochs")
+"""The sizes a task measures for itself (:class:`~crdagger.sim.tasks.TrainingDefaults`)."""
+QUICK_SIZES = {
+    "demos": 40,
+    "base_epochs": 40,
+    "corrections": 12,
+    "residual_epochs": 30,
+    "eval_episodes": 10,
+}
+"""``--quick``: a few minutes on 2 cores (the machinery end to end, not the result)."""
+
+
 @dataclass
 class PipelineConfig:
+    """The pipeline's sizes. ``None`` (the default) for one of :data:`TRAINING_SIZES` takes the
+    task's measured value (``Task.training``: e.g. the base 90 epochs on gear-insert, 30 on
+    book-flip, whose episodes are longer), so a task trains as it was measured unless a spec
+    or a flag says otherwise."""
+
     task: str
-    demos: int = 150
-    base_epochs: int = 100
-    base_lr: float = 1e-3
+    demos: int | None = None
+    base_epochs: int | None = None
+    base_lr: float | None = None
     """At the fit loop's default 3e-4 the base's validation loss was still falling steeply when
     the schedule ended; 1e-3 is what landed it in the paper's regime (docs/training.md)."""
-    corrections: int = 50
+    corrections: int | None = None
     whole_episode: int | None = None
     """Whole-episode corrections among them (default: 15 for tasks that decompose with the
     whole-episode strategy, 0 for zero-label tasks, as the paper's Appendix)."""
-    residual_epochs: int = 60
+    residual_epochs: int | None = None
     eval_episodes: int | None = None
     """Rollouts per arm (default: the task's 20 test cases)."""
     workers: int = 2
     seed: int = 0
 
     def __post_init__(self):
+        from crdagger.sim.tasks import training_defaults
+
+        try:
+            measured = training_defaults(self.task)
+        except KeyError as e:
+            raise ValueError(str(e.args[0])) from None
+        for k in TRAINING_SIZES:
+            if getattr(self, k) is None:
+                setattr(self, k, getattr(measured, k))
         for k in ("demos", "base_epochs", "corrections", "residual_epochs", "workers"):
             if getattr(self, k) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if not self.base_lr > 0:
+            raise ValueError(f"base_lr must be > 0, got {self.base_lr}")
         if self.whole_episode is None:
             from crdagger.training.residual import DEFAULT_STRATEGY
 
@@ -55,44 +84,60 @@ class PipelineConfig:
 
     @classmethod
     def quick(cls, task: str, **kw) -> PipelineConfig:
-        """Small sizes for a few minutes on 2 cores (the machinery end to end, not the result)."""
-        return cls(
-            task=task,
-            **{
-                "demos": 40,
-                "base_epochs": 40,
-                "corrections": 12,
-                "residual_epochs": 30,
-                "eval_episodes": 10,
-                **kw,
-            },
-        )
+        """:data:`QUICK_SIZES` (``kw`` overrides them)."""
+        return cls(task=task, **{**QUICK_SIZES, **kw})
+
+
+def resolve_pipeline_config(
+    task: str | None, *, spec: str | Path | None = None, quick: bool = False, **flags
+) -> tuple[PipelineConfig, dict[str, str]]:
+    """The pipeline's config from the task, a spec file and the command line's flags, and where
+    each of :data:`TRAINING_SIZES` and ``eval_episodes`` came from (``"flag"``, ``"spec
+    <path>"``, ``"quick"`` or ``"<task> default"``).
+
+    Precedence: a flag (``flags``; None values ignored) over the spec over ``quick`` (the
+    flag's or the spec's ``quick = true``) over the task's measured defaults. ``task``: the
+    flag (None: the spec's). A spec is TOML with top-level keys named as
+    :class:`PipelineConfig` fields and an optional ``quick``; unknown keys are refused.
+    """
+    import dataclasses
+
+    from crdagger.studies.specs import read_toml
+
+    doc: dict = {}
+    if spec is not None:
+        doc = {k: v for k, v in read_toml(spec).items() if k != "description"}
+        fields = {f.name for f in dataclasses.fields(PipelineConfig)}
+        unknown = sorted(set(doc) - fields - {"quick"})
+        if unknown:
+            raise ValueError(
+                f"pipeline spec {spec}: unknown keys {unknown}; valid: quick, {', '.join(sorted(fields))}"
+            )
+        quick = quick or bool(doc.pop("quick", False))
+        task = task or doc.get("task")
+        if task is None:
+            raise ValueError(f"pipeline spec {spec} needs a task")
+    doc.pop("task", None)
+    flags = {k: v for k, v in flags.items() if v is not None}
+    kw = {**(QUICK_SIZES if quick else {}), **doc, **flags}
+    cfg = PipelineConfig(task=task, **kw)
+    sources = {}
+    for k in (*TRAINING_SIZES, "eval_episodes"):
+        if k in flags:
+            sources[k] = "flag"
+        elif k in doc:
+            sources[k] = f"spec {spec}"
+        elif quick and k in QUICK_SIZES:
+            sources[k] = "quick"
+        else:
+            sources[k] = f"{task} default"
+    return cfg, sources
 
 
 def load_pipeline_spec(path, **overrides) -> PipelineConfig:
-    """A pipeline spec: TOML with top-level keys named as :class:`PipelineConfig` fields
-    (``task``, ``demos``, ...) and an optional ``quick = true``; unknown keys are refused."""
-    import dataclasses
-    import tomllib
-
-    p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"pipeline spec {p} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"pipeline spec {p} is not valid TOML: {e}") from None
-    doc = {k: v for k, v in doc.items() if k not in ("description",)}
-    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
-    unknown = sorted(set(doc) - fields - {"quick"})
-    if unknown:
-        raise ValueError(f"pipeline spec {p}: unknown keys {unknown}; valid: quick, {', '.join(sorted(fields))}")
-    quick = bool(doc.pop("quick", False))
-    doc.update({k: v for k, v in overrides.items() if v is not None})
-    if "task" not in doc:
-        raise ValueError(f"pipeline spec {p} needs a task")
-    task = doc.pop("task")
-    return PipelineConfig.quick(task, **doc) if quick else PipelineConfig(task=task, **doc)
+    """A pipeline spec (see :func:`resolve_pipeline_config`); ``overrides`` (None ignored,
+    ``task`` included) replace its values."""
+    return resolve_pipeline_config(overrides.pop("task", None), spec=path, **overrides)[0]
 
 
 class PipelineState(StudyState):

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from crdagger.sim.tasks.base import Case, Policy, StageHistory, Task, TaskConfig, TaskPhysics
+from crdagger.sim.tasks.base import (
+    Case,
+    Policy,
+    StageHistory,
+    Task,
+    TaskConfig,
+    TaskPhysics,
+    TrainingDefaults,
+)
 
 __all__ = [
     "Case",
@@ -11,8 +19,10 @@ __all__ = [
     "Task",
     "TaskConfig",
     "TaskPhysics",
+    "TrainingDefaults",
     "get_task",
     "task_names",
+    "training_defaults",
     "TASKS",
 ]
 
@@ -38,3 +48,12 @@ def get_task(name: str, **kwargs) -> Task:
     except KeyError:
         raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
     return cls(**kwargs)
+
+
+def training_defaults(name: str) -> TrainingDefaults:
+    """A registered task's measured training sizes (no task is built); an unknown name raises
+    ``KeyError`` listing valid ones."""
+    try:
+        return TASKS[name].training
+    except KeyError:
+        raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None

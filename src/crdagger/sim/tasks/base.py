@@ -154,6 +154,29 @@ class TaskConfig:
             raise ValueError(f"n_test_cases must be >= 1, got {self.n_test_cases}")
 
 
+@dataclass(frozen=True)
+class TrainingDefaults:
+    """The sizes a task's policies are trained with unless a spec or a flag says otherwise
+    (``crdagger pipeline``): what was measured for the task on the reference machine (2 cores,
+    docs/training.md). A task without measurements of its own keeps these.
+
+    Attributes:
+        demos: expert demos for the base policy.
+        base_epochs: epochs of the diffusion base (about 4k fit steps at 150 demos; a task with
+            longer episodes has more samples per epoch, so fewer epochs).
+        base_lr: the base's learning rate (1e-3 landed the base in the paper's regime; the fit
+            loop's 3e-4 was still falling steeply when the schedule ended).
+        corrections: on-policy delta-correction episodes (the paper's 50).
+        residual_epochs: epochs of the compliant residual.
+    """
+
+    demos: int = 150
+    base_epochs: int = 100
+    base_lr: float = 1e-3
+    corrections: int = 50
+    residual_epochs: int = 60
+
+
 class StageHistory:
     """Per-stage flags latched while an episode runs (``reached[stage]``) plus free-form task
     scratch values (``values``, e.g. the largest book angle seen)."""
@@ -185,6 +208,8 @@ class Task(ABC):
     """The task's :class:`Case` subclass (``case_from_json`` rebuilds one from metadata)."""
     camera: ClassVar[dict[str, Any]] = {}
     """Free-camera settings for renders (see :class:`crdagger.sim.render.CameraSpec`)."""
+    training: ClassVar[TrainingDefaults] = TrainingDefaults()
+    """The task's measured training sizes (:class:`TrainingDefaults`)."""
 
     def __init__(self, config: TaskConfig | None = None):
         self.config = config or self.default_config()

@@ -68,6 +68,7 @@ from crdagger.sim.tasks.base import (
     Task,
     TaskConfig,
     TaskPhysics,
+    TrainingDefaults,
 )
 
 Z_SHELF = 0.10
@@ -226,6 +227,11 @@ class BookFlipTask(Task):
     )
 
     case_type: ClassVar[type[Case]] = BookCase
+    training: ClassVar[TrainingDefaults] = TrainingDefaults(
+        demos=150, base_epochs=30, base_lr=1e-3, corrections=50, residual_epochs=40
+    )
+    """Measured: 30 epochs = 3,630 steps on 150 demos, its episodes being longer than the
+    gear's (docs/training.md, "Measured"); the residual studies trained 40 epochs."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.0, 0.0, 0.18),
         "distance": 0.55,

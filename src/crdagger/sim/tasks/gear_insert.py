@@ -43,6 +43,7 @@ from crdagger.sim.tasks.base import (
     Task,
     TaskConfig,
     TaskPhysics,
+    TrainingDefaults,
 )
 
 # Geometry [m]. Module constants so that tests and docs share them.
@@ -146,6 +147,11 @@ class GearInsertTask(Task):
     obs_fields: ClassVar[tuple[tuple[str, int], ...]] = (("tool_pose9", 9), ("axis_pos", 3))
 
     case_type: ClassVar[type[Case]] = GearCase
+    training: ClassVar[TrainingDefaults] = TrainingDefaults(
+        demos=150, base_epochs=90, base_lr=1e-3, corrections=50, residual_epochs=40
+    )
+    """Measured: 90 epochs = 3,960 steps on 150 demos (docs/training.md, "Measured"); the
+    residual studies trained 40 epochs."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.0, 0.0, 0.06),
         "distance": 0.22,

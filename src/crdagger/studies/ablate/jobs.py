@@ -52,7 +52,7 @@ def _runtime(cfg: AblationConfig, law: str | None):
 
 
 def _fit(cfg: AblationConfig, method: str, seed: int):
-    from crdagger.studies.pipeline import PipelineConfig
+    from crdagger.sim.tasks import training_defaults
     from crdagger.training.fit import FitConfig
 
     kw: dict[str, Any] = {"seed": seed}
@@ -63,7 +63,8 @@ def _fit(cfg: AblationConfig, method: str, seed: int):
     if method in RESIDUAL_METHODS:  # the residual's own defaults (ResidualTrainConfig)
         return FitConfig(epochs=cfg.residual_epochs, warmup_steps=50, ema=False, **kw)
     if method == "retrain":  # from scratch, so at the base's learning rate (docs/training.md)
-        return FitConfig(epochs=cfg.retrain_epochs, lr=PipelineConfig.base_lr, **kw)
+        lr = training_defaults(cfg.task).base_lr
+        return FitConfig(epochs=cfg.retrain_epochs, lr=lr, **kw)
     return FitConfig(epochs=cfg.finetune_epochs, **kw)
 
 
