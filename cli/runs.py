@@ -9,8 +9,9 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import typer
+from rich.text import Text
 
-from crdagger.cli.common import console, err_console, fail, print_json
+from crdagger.cli.common import console, err_console, fail, print_json, warn
 
 app = typer.Typer(
     help="Tracked runs: list, show, compare, sync pending runs.", no_args_is_help=True
@@ -76,10 +77,21 @@ def list_cmd(
                 _key_values(r["metrics"]),
             )
         console.print(table)
-    if waiting:
-        err_console.print(
-            f"[yellow]{len(waiting)} pending run(s)[/] kept on disk while the store was "
+    _warn_pending(waiting)
+
+
+def _warn_pending(rows: list[dict[str, Any]]) -> None:
+    """Say what waits in data/pending-runs/: records to sync, and files that are not records."""
+    unreadable = [r for r in rows if r["status"] == "unreadable"]
+    if len(rows) > len(unreadable):
+        warn(
+            f"{len(rows) - len(unreadable)} pending run(s) kept on disk while the store was "
             "unavailable: run `crdagger runs sync` to log them"
+        )
+    if unreadable:
+        warn(
+            f"{len(unreadable)} unreadable file(s) in the pending-runs directory, kept: "
+            + "; ".join(f"{r['path']}: {r['reason']}" for r in unreadable)
         )
 
 
@@ -196,11 +208,15 @@ def sync_cmd(json: Json = False) -> None:
             colour = {"logged": "green", "already-logged": "green", "skipped": "yellow"}.get(
                 r["status"], "red"
             )
+            what = r["path"] if r["status"] == "unreadable" else f"{r['experiment']}/{r['name']}"
             console.print(
-                f"[{colour}]{r['status']}[/] {r['experiment']}/{r['name']} -> {r['run_id'] or '-'}"
-                + (f"  ({r['note']})" if r["note"] else "")
+                Text.assemble(
+                    (r["status"], colour),
+                    f" {what} -> {r['run_id'] or '-'}" + (f"  ({r['note']})" if r["note"] else ""),
+                ),
+                soft_wrap=True,
             )
-    if any(r["status"] == "failed" for r in rows):
+    if any(r["status"] in ("failed", "unreadable") for r in rows):
         raise typer.Exit(1)
 
 
@@ -216,10 +232,14 @@ def pending_cmd(json: Json = False) -> None:
     if not rows:
         console.print("no pending runs")
     for r in rows:
-        console.print(
-            f"{r['created']}  {r['experiment']}/{r['name']}  {r['status']}  {r['metrics']} metrics"
-            f"  {r['artifacts']} artifacts  ({r['reason']})  {r['path']}"
-        )
+        if r["status"] == "unreadable":
+            line = f"unreadable  {r['path']}  ({r['reason']})"
+        else:
+            line = (
+                f"{r['created']}  {r['experiment']}/{r['name']}  {r['status']}  "
+                f"{r['metrics']} metrics  {r['artifacts']} artifacts  ({r['reason']})  {r['path']}"
+            )
+        console.print(Text(line), soft_wrap=True)
 
 
 def ui(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -131,3 +132,72 @@ def test_collect_on_a_store_that_fails_to_set_up_keeps_store_and_run(tmp_path, m
         json.loads(p.read_text()) for p in (tmp_path / "data" / "pending-runs").glob("*.json")
     ]
     assert rec["status"] == "FINISHED" and rec["tags"]["crdagger.step"] == "collect"
+
+
+# A process that opens a run on the given store, says so, and waits to be killed.
+_SLEEPER = """
+import sys, time
+from crdagger.tracking import MlflowTracker
+with MlflowTracker(sys.argv[1]).run("train-slow", "gear-insert") as run:
+    print(run.run_id, flush=True)
+    time.sleep(120)
+"""
+
+
+def _start_sleeper(store_uri: str, home: Path) -> tuple[subprocess.Popen, str]:
+    p = subprocess.Popen(
+        [sys.executable, "-c", _SLEEPER, store_uri],
+        env=_env(home),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    run_id = p.stdout.readline().strip()
+    assert run_id, p.communicate(timeout=30)[1]
+    return p, run_id
+
+
+def test_sigterm_ends_the_run_killed(workspace, store_uri, client):
+    p, run_id = _start_sleeper(store_uri, workspace)
+    p.send_signal(signal.SIGTERM)
+    p.communicate(timeout=60)
+    assert p.returncode != 0
+    r = client.get_run(run_id)
+    assert r.info.status == "KILLED" and "SIGTERM" in r.data.tags["crdagger.error"]
+    assert r.info.end_time is not None
+
+
+def test_a_run_left_running_by_a_killed_process_is_marked_killed_on_next_use(
+    workspace, store_uri, client
+):
+    p, dead = _start_sleeper(store_uri, workspace)
+    assert client.get_run(dead).data.tags["crdagger.pid"] == str(p.pid)
+    p.kill()  # SIGKILL: nothing in the process runs
+    p.communicate(timeout=60)
+    assert client.get_run(dead).info.status == "RUNNING"
+    with MlflowTracker(store_uri).run("alive", "gear-insert") as live:  # this process: alive
+        MlflowTracker(store_uri).client()  # the next command opening the store
+        assert client.get_run(live.run_id).info.status == "RUNNING"
+    r = client.get_run(dead)
+    assert r.info.status == "KILLED" and r.info.end_time is not None
+    assert f"pid {p.pid}" in r.data.tags["crdagger.error"]
+
+
+def test_a_corrupt_pending_record_is_named_and_kept(workspace):
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+
+    pending = workspace / "data" / "pending-runs"
+    pending.mkdir()
+    bad = pending / "0123abcd.json"
+    bad.write_text('{"schema": 1, "id": "0123abcd", "name": ')  # cut off mid-write
+    runner = CliRunner()
+    r = runner.invoke(app, ["runs", "sync"])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 1 and str(bad) in text and "not valid JSON" in text, r.output
+    assert bad.is_file()
+    r = runner.invoke(app, ["runs", "pending"])
+    assert r.exit_code == 0 and str(bad) in " ".join(r.output.split())
+    r = runner.invoke(app, ["runs", "list"])
+    assert r.exit_code == 0 and "1 unreadable" in " ".join(r.output.split()), r.output

@@ -13,6 +13,7 @@ import pytest
 from crdagger.tracking import MlflowTracker, TrackingUnavailableError
 from crdagger.tracking import tags as T
 from crdagger.tracking.pending import PendingRecord
+from crdagger.tracking.sync import sync_pending
 
 UNREACHABLE = "http://127.0.0.1:9"  # the discard port: nothing listens
 
@@ -79,12 +80,12 @@ def test_unreachable_server_keeps_the_run_and_sync_logs_it(workspace, tracker, c
         with MlflowTracker(UNREACHABLE, on_unavailable="raise").run("x", "e"):
             pass
     # the store is back (here: the workspace's sqlite store): sync logs it and deletes the record
-    (row,) = tracker.sync_pending()
+    (row,) = sync_pending(tracker)
     assert row["status"] == "logged" and row["note"] == ""
     _check_synced(client, row["run_id"], tmp_path)
     assert client.get_run(row["run_id"]).data.tags[T.PENDING_ID] == rec["id"]
     assert not list(tracker.pending_dir.iterdir())
-    assert tracker.sync_pending() == []
+    assert sync_pending(tracker) == []
 
 
 def test_locked_store_falls_back_then_syncs(tracker, client, store_uri, tmp_path):
@@ -100,7 +101,7 @@ def test_locked_store_falls_back_then_syncs(tracker, client, store_uri, tmp_path
     assert "database is locked" in warnings[0] and store_uri in warnings[0]
     assert "wait for it or stop it" in warnings[0]
     assert run.pending_path.exists()
-    (row,) = tracker.sync_pending()
+    (row,) = sync_pending(tracker)
     _check_synced(client, row["run_id"], tmp_path)
 
 
@@ -155,7 +156,7 @@ def test_store_lost_mid_run_completes_the_same_run_on_sync(
     assert client.get_run(run.run_id).info.status == "RUNNING"  # as the store last saw it
     rec = json.loads(run.pending_path.read_text())
     assert rec["run_id"] == run.run_id and len(rec["metrics"]) == 150
-    (row,) = tracker.sync_pending()
+    (row,) = sync_pending(tracker)
     assert row["run_id"] == run.run_id
     _check_synced(client, run.run_id, tmp_path)
 
@@ -170,7 +171,7 @@ def test_sync_is_idempotent_and_keeps_parents_first(workspace, tracker, client, 
     backup.mkdir()
     for p in recs:
         shutil.copy(p, backup / p.name)
-    rows = tracker.sync_pending()
+    rows = sync_pending(tracker)
     assert [r["name"] for r in rows] == ["study", "train-gear-insert-s0"]
     child = client.get_run(rows[1]["run_id"])
     assert child.data.tags[T.MLFLOW_PARENT_RUN_ID] == rows[0]["run_id"]
@@ -178,7 +179,7 @@ def test_sync_is_idempotent_and_keeps_parents_first(workspace, tracker, client, 
     # a crash between logging and deleting leaves the records: syncing again adds nothing
     for p in backup.iterdir():
         shutil.copy(p, tracker.pending_dir / p.name)
-    again = tracker.sync_pending()
+    again = sync_pending(tracker)
     assert {r["status"] for r in again} == {"already-logged"}
     assert len(tracker.find_runs("t-resilience")) == 2
     assert len(client.get_metric_history(rows[1]["run_id"], "loss")) == 250
@@ -196,7 +197,7 @@ def test_crashed_process_record_is_logged_failed(tracker, client, tmp_path):
     rec.data["pid"] = 2**22 + 12345  # no such process
     rec.add_metrics([("loss", 0.5, 1, 0)])
     rec.save()
-    (row,) = tracker.sync_pending()
+    (row,) = sync_pending(tracker)
     r = client.get_run(row["run_id"])
     assert r.info.status == "FAILED" and "ended before the run did" in r.data.tags[T.ERROR]
     # a record its (live) process is still writing is left alone
@@ -207,7 +208,7 @@ def test_crashed_process_record_is_logged_failed(tracker, client, tmp_path):
         experiment="t-resilience",
         name="live",
     )
-    (row,) = tracker.sync_pending()
+    (row,) = sync_pending(tracker)
     assert row["status"] == "skipped" and live.path.exists()
 
 
@@ -216,5 +217,5 @@ def test_sync_while_still_unavailable_deletes_nothing(tmp_path):
     with down.run("x", "e"):
         pass
     with pytest.raises(TrackingUnavailableError, match="unavailable"):
-        down.sync_pending()
+        sync_pending(down)
     assert len(list((tmp_path / "p").glob("*.json"))) == 1

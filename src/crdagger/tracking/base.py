@@ -26,8 +26,10 @@ Studies (parent in the driver, children in worker processes)::
                                   params=..., parent=ref) as run:
             ...
 
-A run whose body raises ends FAILED (KILLED for KeyboardInterrupt) with the exception as the
-``crdagger.error`` tag, and the exception propagates.
+A run whose body raises ends FAILED (KILLED for KeyboardInterrupt, and for SIGTERM, which an open
+run turns into :class:`Terminated`) with the exception as the ``crdagger.error`` tag, and the
+exception propagates. A run whose process died without closing it (SIGKILL, power loss) is
+marked KILLED the next time a command opens the store.
 """
 
 from __future__ import annotations
@@ -61,6 +63,11 @@ class TrackingUnavailableError(TrackingError):
         self.uri = uri
         self.reason = reason
         super().__init__(unavailable_message(uri, reason))
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived while a run was open (raised in the main thread, like Ctrl-C's
+    KeyboardInterrupt, so every cleanup that handles Ctrl-C handles it; the run ends KILLED)."""
 
 
 class RunNotFoundError(TrackingError, LookupError):

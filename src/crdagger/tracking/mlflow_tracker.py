@@ -24,8 +24,12 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
+import signal
+import socket
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -40,6 +44,7 @@ from crdagger.tracking.base import (
     RunHandle,
     RunNotFoundError,
     RunRef,
+    Terminated,
     Tracker,
     TrackingError,
     TrackingUnavailableError,
@@ -49,7 +54,7 @@ from crdagger.tracking.base import (
     truncate,
     unavailable_message,
 )
-from crdagger.tracking.pending import PendingRecord, now_ms
+from crdagger.tracking.pending import PendingRecord, now_ms, pid_alive
 
 log = logging.getLogger("crdagger.tracking")
 
@@ -173,6 +178,8 @@ class MlflowTracker(Tracker):
         with S.setup_lock(db):
             client = MlflowClient(tracking_uri=self._uri)
             client.search_experiments(max_results=1)  # opens (and on first use creates) the store
+        if self.on_unavailable == "pending":  # a command that logs: it tidies up first
+            end_orphaned_runs(client)
         return client
 
     def _mark_unavailable(self, exc: BaseException) -> str:
@@ -243,7 +250,7 @@ class MlflowTracker(Tracker):
     ) -> Iterator[RunHandle]:
         pref = self._parent_ref(parent, experiment)
         flat = flatten_params(params or {}) if params else {}
-        all_tags = dict(tags or {})
+        all_tags = {T.PID: os.getpid(), T.HOST: socket.gethostname(), **(tags or {})}
         if pref is not None:
             if pref.run_id:
                 all_tags[T.MLFLOW_PARENT_RUN_ID] = pref.run_id
@@ -252,7 +259,7 @@ class MlflowTracker(Tracker):
         str_tags = stringify_tags(all_tags)
         handle = MlflowRunHandle(self, name, experiment, str_tags.get(T.STEP))
         handle._open(flat, str_tags, pref)
-        with _closing(handle):
+        with _sigterm_raises(), _closing(handle):
             yield handle
 
     @contextmanager
@@ -281,7 +288,7 @@ class MlflowTracker(Tracker):
         if handle._run_id is None:
             handle.name = handle.name or run_id
             handle._go_pending(self._unavailable or "unavailable", run_id=run_id)
-        with _closing(handle):
+        with _sigterm_raises(), _closing(handle):
             yield handle
 
     def find_runs(
@@ -316,11 +323,60 @@ class MlflowTracker(Tracker):
         runs = self.find_runs(None, flt)  # newest first: the newest of a re-run name wins
         return {r.info.run_name: r.info.run_id for r in reversed(runs)}
 
-    def sync_pending(self, pending_dir: str | Path | None = None) -> list[dict[str, Any]]:
-        """Replay pending records into this store; see :mod:`crdagger.tracking.sync`."""
-        from crdagger.tracking.sync import sync_pending
 
-        return sync_pending(self, Path(pending_dir) if pending_dir else self.pending_dir)
+def end_orphaned_runs(client: Any) -> list[str]:
+    """Mark KILLED the RUNNING runs of this host whose process is gone; returns their ids.
+
+    A process killed by SIGKILL (or the OOM killer, or a power cut) cannot close its run, which
+    then says RUNNING forever. Every run records ``crdagger.pid`` and ``crdagger.host``, so the
+    next command that opens the store can tell. Never fails the command that calls it.
+    """
+    host = socket.gethostname()
+    ended = []
+    try:
+        ids = [e.experiment_id for e in client.search_experiments()]
+        flt = f"attributes.status = 'RUNNING' and tags.`{T.HOST}` = '{host}'"
+        for run in client.search_runs(ids, filter_string=flt, max_results=1000) if ids else []:
+            pid = run.data.tags.get(T.PID)
+            if pid is None or pid_alive(pid, host):
+                continue
+            client.set_tag(
+                run.info.run_id,
+                T.ERROR,
+                f"the process (pid {pid} on {host}) ended without closing the run (killed?); "
+                "marked KILLED when the store was next opened",
+            )
+            client.set_terminated(run.info.run_id, "KILLED")
+            ended.append(run.info.run_id)
+    except Exception as e:  # tidying up must not cost a command its run
+        log.debug("could not check for orphaned runs: %s", e)
+    return ended
+
+
+@contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """While a run is open, SIGTERM raises :class:`Terminated` in the main thread, as Ctrl-C
+    raises KeyboardInterrupt, so the run ends KILLED instead of RUNNING forever.
+
+    Only where nobody else chose what SIGTERM does (the default handler) and only in a main
+    process: a pool worker that caught it would carry on and hang the pool that terminates it.
+    """
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or multiprocessing.parent_process() is not None
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    ):
+        yield
+        return
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        raise Terminated("SIGTERM")
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextmanager

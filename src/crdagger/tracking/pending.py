@@ -19,8 +19,9 @@ Record layout (schema 1)::
      "artifacts": [{"path": "...", "subdir": null, "copied": true, "source": "..."}],
      "datasets": [{"name": ..., "digest": ..., "source": ..., "context": "training"}]}
 
-``crdagger runs sync`` (:func:`sync_pending`) replays each record into the now reachable store
-and deletes it only after its run is terminated there.
+``crdagger runs sync`` (:func:`crdagger.tracking.sync.sync_pending`) replays each record into
+the now reachable store and deletes it only after its run is terminated there; a file that is
+not a record is named (:func:`scan_records`) and kept.
 """
 
 from __future__ import annotations
@@ -37,6 +38,10 @@ from typing import Any
 
 SCHEMA = 1
 COPY_LIMIT_BYTES = 64 * 1024 * 1024
+_REQUIRED = (
+    "id", "experiment", "name", "status", "start_time_ms", "params", "tags", "metrics",
+    "artifacts", "datasets",
+)  # fmt: skip
 
 
 def now_ms() -> int:
@@ -110,9 +115,22 @@ class PendingRecord:
 
     @classmethod
     def load(cls, path: Path) -> PendingRecord:
-        data = json.loads(path.read_text())
+        """Read a record; :class:`ValueError` says what is wrong with a file that is not one."""
+        try:
+            data = json.loads(path.read_text())
+        except UnicodeDecodeError as e:
+            raise ValueError(f"not valid JSON (not UTF-8 text: {e.reason})") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(
+                f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})"
+            ) from None
+        if not isinstance(data, dict):
+            raise ValueError(f"not a pending-run record (a JSON {type(data).__name__})")
         if data.get("schema") != SCHEMA:
-            raise ValueError(f"{path}: unknown pending-record schema {data.get('schema')!r}")
+            raise ValueError(f"unknown pending-record schema {data.get('schema')!r}")
+        missing = [k for k in _REQUIRED if k not in data]
+        if missing:
+            raise ValueError(f"not a complete pending-run record (missing {', '.join(missing)})")
         return cls(path, data)
 
     def save(self) -> None:
@@ -181,28 +199,59 @@ class PendingRecord:
         self.path.unlink(missing_ok=True)
 
 
-def list_records(pending_dir: Path) -> list[PendingRecord]:
-    """All readable records, oldest first (unreadable ones are skipped, never deleted)."""
-    out = []
+def scan_records(pending_dir: Path) -> tuple[list[PendingRecord], list[tuple[Path, str]]]:
+    """The readable records, oldest first, and ``(path, what is wrong)`` for each file that is
+    not one (a record cut off by a full disk, a file edited by hand). Unreadable files are
+    reported, never deleted: they may be the only copy of a run."""
+    records, unreadable = [], []
     for p in sorted(pending_dir.glob("*.json")) if pending_dir.is_dir() else []:
         try:
-            out.append(PendingRecord.load(p))
-        except (OSError, ValueError):
-            continue
-    return sorted(out, key=lambda r: (r.data["start_time_ms"], r.id))
+            records.append(PendingRecord.load(p))
+        except OSError as e:
+            unreadable.append((p, f"cannot read it ({e.strerror or e})"))
+        except ValueError as e:
+            unreadable.append((p, str(e)))
+    return sorted(records, key=lambda r: (r.data["start_time_ms"], r.id)), unreadable
+
+
+def pid_alive(pid: Any, host: Any) -> bool:
+    """Whether process ``pid`` on ``host`` may still be running.
+
+    A process on another machine cannot be checked: False (its record or run was copied here,
+    or the machine is gone). A pid that was reused by an unrelated process reads as alive, so
+    the answer errs on the side of leaving a run alone.
+    """
+    if host != socket.gethostname():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (OSError, TypeError, ValueError):
+        return True
+    return True
 
 
 def process_alive(rec: PendingRecord) -> bool:
     """Whether the process that writes ``rec`` may still be running (then sync leaves it)."""
-    if rec.data.get("host") != socket.gethostname():
-        return False  # another machine's record: its writer cannot be checked; it was copied here
-    try:
-        os.kill(int(rec.data["pid"]), 0)
-    except ProcessLookupError:
-        return False
-    except (OSError, ValueError):
-        return True
-    return True
+    return pid_alive(rec.data.get("pid"), rec.data.get("host"))
+
+
+def summarize_unreadable(path: Path, problem: str) -> dict[str, Any]:
+    """A :func:`summarize` row for a file in the pending directory that is not a record."""
+    return {
+        "id": None,
+        "path": str(path),
+        "experiment": None,
+        "name": None,
+        "status": "unreadable",
+        "created": None,
+        "reason": f"{problem}; kept: fix or delete it",
+        "tracking_uri": None,
+        "metrics": 0,
+        "params": 0,
+        "artifacts": 0,
+    }
 
 
 def summarize(rec: PendingRecord) -> dict[str, Any]:

@@ -18,7 +18,8 @@ from crdagger.tracking import store as S
 from crdagger.tracking import tags as T
 from crdagger.tracking.base import RunNotFoundError, TrackingError
 from crdagger.tracking.mlflow_tracker import MlflowTracker
-from crdagger.tracking.pending import list_records, summarize
+from crdagger.tracking.pending import scan_records, summarize, summarize_unreadable
+from crdagger.tracking.sync import sync_pending
 
 FIRST_STEP_HINT = "run `crdagger pipeline --quick` first"
 
@@ -266,17 +267,15 @@ def compare_runs(
 
 
 def pending(pending_dir: str | Path | None = None) -> list[dict[str, Any]]:
-    """Summaries of the pending-run records waiting for ``crdagger runs sync``."""
-    return [
-        summarize(r)
-        for r in list_records(Path(pending_dir) if pending_dir else S.default_pending_dir())
-    ]
+    """Summaries of the pending-run records waiting for ``crdagger runs sync``, then one row
+    (``status`` "unreadable", ``reason`` what is wrong) per file there that is not a record."""
+    records, unreadable = scan_records(Path(pending_dir or S.default_pending_dir()))
+    return [summarize(r) for r in records] + [summarize_unreadable(*u) for u in unreadable]
 
 
 def sync(uri: str | None = None, pending_dir: str | Path | None = None) -> list[dict[str, Any]]:
     """Replay pending records into ``uri``'s store (raises if it is still unavailable)."""
-    tr = MlflowTracker(uri, pending_dir=pending_dir, on_unavailable="raise")
-    return tr.sync_pending()
+    return sync_pending(MlflowTracker(uri, pending_dir=pending_dir, on_unavailable="raise"))
 
 
 def ui_command(port: int = 5000, uri: str | None = None, host: str = "127.0.0.1") -> list[str]:

@@ -6,35 +6,51 @@ dataset inputs and artifacts, then its status. The record is deleted only after 
 idempotent: a replayed run carries ``crdagger.pending_id``; a record whose run is already
 terminated is just deleted, and a half-replayed run (still RUNNING) is deleted and redone.
 Parents are replayed before their children (a child written while its parent was itself pending
-refers to it by pending id). Records of a process that is still running are left alone.
+refers to it by pending id). Records of a process that is still running are left alone. A file
+that is not a record (cut off, edited) gets an ``unreadable`` row naming it and is kept.
+
+This module sits on top of :mod:`~crdagger.tracking.mlflow_tracker` (which never imports it).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from crdagger.tracking import store as S
 from crdagger.tracking import tags as T
 from crdagger.tracking.base import TrackingUnavailableError
-from crdagger.tracking.pending import PendingRecord, list_records, now_ms, process_alive
-
-if TYPE_CHECKING:
-    from crdagger.tracking.mlflow_tracker import MlflowTracker
+from crdagger.tracking.mlflow_tracker import MlflowTracker, dataset_input
+from crdagger.tracking.pending import PendingRecord, now_ms, process_alive, scan_records
 
 _BATCH = 1000
 
 
-def sync_pending(tracker: MlflowTracker, pending_dir: Path) -> list[dict[str, Any]]:
-    """Log every pending record in ``pending_dir`` to ``tracker``'s store; one report row each.
+def sync_pending(tracker: MlflowTracker, pending_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Log every pending record in ``pending_dir`` (default: the tracker's) to ``tracker``'s
+    store; one report row each (``status``: logged | already-logged | skipped | failed |
+    unreadable).
 
     Raises :class:`TrackingUnavailableError` (nothing deleted) if the store is still unavailable.
     """
-    records = list_records(pending_dir)
+    records, unreadable = scan_records(Path(pending_dir or tracker.pending_dir))
+    report = [
+        {
+            "pending_id": None,
+            "path": str(path),
+            "name": None,
+            "experiment": None,
+            "run_status": None,
+            "status": "unreadable",
+            "run_id": None,
+            "note": f"{problem}; kept: fix or delete it",
+        }
+        for path, problem in unreadable
+    ]
     if not records:
-        return []
+        return report
     client = tracker.client(strict=True)
     done: dict[str, str] = {}  # pending id -> run id
-    report = []
     # parents first: a record's parent is either a live run or another record
     remaining = list(records)
     while remaining:
@@ -80,8 +96,6 @@ def _sync_one(tracker: MlflowTracker, client: Any, rec: PendingRecord, done: dic
     except TrackingUnavailableError:
         raise
     except Exception as e:
-        from crdagger.tracking import store as S
-
         if S.is_unavailable(e):
             raise TrackingUnavailableError(tracker.uri, S.describe(e)) from e
         return _row(rec, "failed", note=f"{type(e).__name__}: {e}")
@@ -92,8 +106,6 @@ def _sync_one(tracker: MlflowTracker, client: Any, rec: PendingRecord, done: dic
 
 def _replay(tracker: MlflowTracker, client: Any, rec: PendingRecord, done: dict) -> tuple[str, str]:
     from mlflow.entities import Metric, Param, RunTag
-
-    from crdagger.tracking.mlflow_tracker import dataset_input
 
     d = rec.data
     tags = dict(d["tags"])

@@ -28,6 +28,8 @@ Lineage (outputs on the producing run, inputs on the consuming run; paths are ab
 
 Failure and recovery
     ``crdagger.error``       ``ExceptionType: message`` of a FAILED/KILLED run
+    ``crdagger.pid``, ``crdagger.host``  the process that opened the run: a RUNNING run whose
+                             process is gone is marked KILLED when a command next opens the store
     ``crdagger.pending_id``  on a run replayed by ``crdagger runs sync``: the pending record's id
                              (makes sync idempotent)
 """
@@ -50,6 +52,8 @@ INPUT_MODEL = "crdagger.input.model"
 INPUT_MODEL_RUN = "crdagger.input.model_run"
 
 ERROR = "crdagger.error"
+PID = "crdagger.pid"
+HOST = "crdagger.host"
 PENDING_ID = "crdagger.pending_id"
 
 # MLflow's own names (mlflow.utils.mlflow_tags), repeated here so callers never import mlflow.
