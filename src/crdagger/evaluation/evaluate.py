@@ -68,7 +68,17 @@ def stagewise_table(results: list[dict[str, bool]], stages, label: str = "") -> 
     for s in stages:
         k = int(sum(bool(r[s]) for r in results))
         ci = binomtest(k, n).proportion_ci(method="wilson")
-        rows.append({"policy": label, "stage": s, "success": k, "n": n, "rate": k / n, "ci_low": ci.low, "ci_high": ci.high})
+        rows.append(
+            {
+                "policy": label,
+                "stage": s,
+                "success": k,
+                "n": n,
+                "rate": k / n,
+                "ci_low": ci.low,
+                "ci_high": ci.high,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -146,12 +156,13 @@ def evaluate_arms(
     on_episode: Callable[[PolicySpec, int, EpisodeRecording], None] | None = None,
 ) -> list[EvalResult]:
     """Evaluate each spec on the same cases and seeds, writing every rollout to one store
-    (episode metadata ``policy`` tells the arms apart)."""
-    from crdagger.data.store import EpisodeStore
+    (episode metadata ``policy`` tells the arms apart). The store is marked complete only when
+    every arm has run; an evaluation that fails before its first rollout leaves no store
+    (:func:`crdagger.workspace.store_session`)."""
+    from crdagger import workspace
 
-    store = EpisodeStore.create(path, task.name, exist_ok=True)
     out = []
-    with store.writer() as writer:
+    with workspace.store_session(path, task.name) as writer:
         for spec in specs:
 
             def write(j: int, rec: EpisodeRecording, spec=spec) -> None:

@@ -206,12 +206,12 @@ def collect_to_store(
     episode ids. An append draws new cases (``cfg.first_episode`` is set from the store)."""
     from dataclasses import replace
 
-    from crdagger.data.store import EpisodeStore
+    from crdagger import workspace
 
-    store = EpisodeStore.create(path, task.name, exist_ok=True)
     ids: list[int] = []
-    with store.writer() as writer:
-        cfg = replace(cfg, first_episode=len(store))
+    # Marked complete only when the collection ends; a failed one leaves no empty store.
+    with workspace.store_session(path, task.name) as writer:
+        cfg = replace(cfg, first_episode=len(writer.store))
 
         def write(i: int, rec: EpisodeRecording) -> None:
             ids.append(writer.append(rec.to_episode()))

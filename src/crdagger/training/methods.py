@@ -33,6 +33,7 @@ needs_base=..., run=fn))`` where ``fn(request, callbacks, resume) -> TrainResult
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -61,7 +62,7 @@ __all__ = [
     "train",
 ]
 
-REQUEST_FILE = "train_request.json"
+REQUEST_FILE = workspace.REQUEST_FILE
 
 
 class MethodNotImplementedError(NotImplementedError):
@@ -171,8 +172,23 @@ def train(
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"{out} exists and is not empty; pass --resume to continue it")
     out.mkdir(parents=True, exist_ok=True)
+    workspace.mark_model_complete(out, False)  # written again, last, when the run returns
     f.write_text(json.dumps(request.to_json(), indent=2) + "\n")
-    return m.run(request, callbacks, resume)
+    try:
+        result = m.run(request, callbacks, resume)
+    except BaseException:
+        if not resume and _holds_only_the_request(out):
+            # Nothing to resume and nothing to keep: leave no directory behind.
+            f.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+    workspace.mark_model_complete(out)
+    return result
+
+
+def _holds_only_the_request(out: Path) -> bool:
+    return [p.name for p in out.iterdir()] == [REQUEST_FILE]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,7 +214,10 @@ def _open_stores(request: TrainRequest) -> list[Any]:
 
 
 def _select(
-    stores: Sequence[Any], modes: frozenset[str], correction_label: str, include_faulted: bool = False
+    stores: Sequence[Any],
+    modes: frozenset[str],
+    correction_label: str,
+    include_faulted: bool = False,
 ) -> list[list[Any]]:
     """Episode items per group (demos, corrections), each to be split by episode separately
     (faulted episodes skipped unless ``include_faulted``)."""
