@@ -155,3 +155,19 @@ def test_stage_tick_labels_do_not_overlap(tmp_path):
     assert all(s in shown[k] for k, s in enumerate(GEAR)), shown
     rep.save(tmp_path / "out")
     rep.close()
+
+
+def test_the_report_does_not_import_scipy_stats(tmp_path):
+    # scipy.stats cost ~1 s of `crdagger report stagewise`'s start (measured, 2 cores); the
+    # Wilson interval is its closed form (checked against scipy above)
+    import subprocess
+    import sys
+
+    store = write_store(tmp_path / "e.zarr", _gear(RESIDUAL, [(1, 1, 0)]))
+    code = (
+        "import sys; from crdagger.reports.stagewise import stagewise_success; "
+        f"stagewise_success({str(store)!r}).close(); "
+        "print('scipy.stats' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"]

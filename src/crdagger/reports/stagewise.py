@@ -12,15 +12,16 @@ the table's ``policy`` column.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import textwrap
 from collections import Counter
 from collections.abc import Iterable, Sequence
+from statistics import NormalDist
 
 import numpy as np
 import pandas as pd
-from scipy.stats import binomtest
 
 from crdagger.data.schema import EpisodeMeta
 from crdagger.reports.common import InputError, Report, StoresArg, input_record, open_stores, pyplot
@@ -36,13 +37,16 @@ __all__ = [
 
 
 def wilson_ci(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (``scipy.stats.binomtest``)."""
+    """Wilson score interval of a binomial proportion (what ``scipy.stats.binomtest(k,
+    n).proportion_ci(method="wilson")`` gives), in closed form: importing scipy.stats cost a
+    second of every report's start."""
     if n <= 0:
         return float("nan"), float("nan")
-    ci = binomtest(int(successes), int(n)).proportion_ci(
-        confidence_level=confidence, method="wilson"
-    )
-    return float(ci.low), float(ci.high)
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p, zz = successes / n, z * z / n
+    centre = (p + zz / 2) / (1 + zz)
+    half = z / (1 + zz) * math.sqrt(p * (1 - p) / n + zz / (4 * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def method_label(meta: EpisodeMeta, store_path: str | os.PathLike[str]) -> str:
