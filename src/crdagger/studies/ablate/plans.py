@@ -85,23 +85,16 @@ Planner = Callable[[AblationConfig, StudyContext, list[int]], list[Job]]
 # ------------------------------------------------------------------------- residual options
 
 
-def residual_options(
-    strategy: str,
-    labels: str | None = None,
-    sampler: str = "post-onset",
-    head: str = "mlp",
-) -> dict[str, Any]:
-    """The residual's training options (``TrainRequest.options``) of every study arm — the one
-    place a study writes them. ``labels``: the labels job whose look-ahead the residual is
-    executed at (None: a DAgger arm, which labels its own rounds with the look-ahead estimated
-    from its first store)."""
-    options: dict[str, Any] = {
-        "sampler": sampler,
-        "sampler_weight": 4.0,
-        "sampler_window_s": 0.3,
-        "strategy": strategy,
-        "head": head,
-    }
+def residual_options(strategy: str, labels: str | None = None, **varied: str) -> dict[str, Any]:
+    """The residual's training options of a study arm — the one place a study writes them, as
+    the flat keys of :class:`~crdagger.training.request.ResidualOptions` (which validates
+    them and holds every default: a study writes only what it sets).
+
+    ``strategy``: the labels' decomposition strategy; ``labels``: the labels job whose
+    look-ahead the residual is executed at (None: a DAgger arm, which labels its own rounds);
+    ``varied``: what the study varies (``sampler=``, ``head=``).
+    """
+    options: dict[str, Any] = {"strategy": strategy, **varied}
     if labels is not None:
         options["lookahead_ms"] = f"@{labels}.lookahead_ms"
     return options
@@ -274,8 +267,10 @@ def _shared_store_plan(
     return jobs
 
 
-def plan_sampling(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
-    """uniform / around-onset / post-onset: only the residual's sample weights differ."""
+def _one_option_varied(
+    cfg: AblationConfig, ctx: StudyContext, seeds: list[int], option: str
+) -> list[Job]:
+    """A shared-store study whose variants are the values of one residual option."""
     st = _strategy(cfg, ctx.task)
     lab = f"labels-{st}"
     return _shared_store_plan(
@@ -284,9 +279,14 @@ def plan_sampling(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> l
         seeds,
         [st],
         lambda v, s: _train_arm(
-            v, s, "compliant-residual", lab, ctx, residual_options(st, lab, sampler=v)
+            v, s, "compliant-residual", lab, ctx, residual_options(st, lab, **{option: v})
         ),
     )
+
+
+def plan_sampling(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """uniform / around-onset / post-onset: only the residual's sample weights differ."""
+    return _one_option_varied(cfg, ctx, seeds, "sampler")
 
 
 def plan_decomposition(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
@@ -317,17 +317,7 @@ def plan_update_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int])
 
 def plan_policy_head(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
     """mlp / gaussian / flow heads of the compliant residual on one store."""
-    st = _strategy(cfg, ctx.task)
-    lab = f"labels-{st}"
-    return _shared_store_plan(
-        cfg,
-        ctx,
-        seeds,
-        [st],
-        lambda v, s: _train_arm(
-            v, s, "compliant-residual", lab, ctx, residual_options(st, lab, head=v)
-        ),
-    )
+    return _one_option_varied(cfg, ctx, seeds, "head")
 
 
 # ------------------------------------------------------------------------- a batch per method
