@@ -14,6 +14,7 @@ pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.[ray]'
 from crdagger.studies.ablate import run_ablation  # noqa: E402
 from crdagger.studies.specs import AblationConfig  # noqa: E402
 from crdagger.tracking import get_tracker  # noqa: E402
+from crdagger.tracking import tags as T  # noqa: E402
 
 # the smallest study with a dependency chain (labels -> residual) and a matched base arm; a fixed
 # look-ahead skips its estimation
@@ -53,6 +54,7 @@ def child_runs(db: Path, res) -> dict[str, dict]:
         for rid, name, status in rows:
             tags = table("select key, value from tags where run_uuid = ?", rid)
             tags.pop("mlflow.parentRunId")
+            tags.pop(T.PID, None)  # the process that ran it differs by design
             metrics = table("select key, value from latest_metrics where run_uuid = ?", rid)
             out[name] = {
                 "status": status,
@@ -77,7 +79,9 @@ def test_ray_executor_gives_the_local_executors_study(home):
     db = home / "data" / "mlflow.db"
     runs_local, runs_ray = child_runs(db, local), child_runs(db, ray)
     assert set(runs_ray) == {"labels-zero-label", "base-s0", "post-onset-s0"}
-    assert runs_ray == runs_local
+    for name, run in runs_ray.items():
+        for part in ("status", "params", "tags", "metrics"):
+            assert run[part] == runs_local[name][part], (name, part)
     assert all(r["status"] == "FINISHED" for r in runs_ray.values())
     # the residual trained on the same samples to the same loss in a Ray worker
     assert runs_ray["post-onset-s0"]["metrics"]["train.best_val_loss"] is not None
