@@ -49,11 +49,13 @@ def eval_command(
         fail(str(e.args[0]))
     pol = policy if policy in ("expert", "degraded-expert") else resolve_policy(t.name, policy)
     res = resolve_residual(t.name, residual)
-    out = out or workspace.new_store_path(t.name, "evaluations")
     try:
+        out = out or workspace.new_store_path(t.name, "evaluations")
         payload = run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=json)
     except (ValueError, RuntimeError) as e:
         fail(str(e))
+    except OSError as e:  # an unwritable --out or workspace, a full disk
+        fail(f"cannot use {e.filename or out}: {e.strerror or e}")
     if json:
         print_json(payload)
         return

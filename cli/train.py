@@ -131,6 +131,8 @@ def train(
         fail(str(e))
     except (CheckpointError, StoreError, FileExistsError, ValueError) as e:
         fail(str(e))
+    except OSError as e:  # an unwritable --out or workspace, a full disk while saving
+        fail(f"cannot use {e.filename or 'the run directory'}: {e.strerror or e}")
     payload = result.to_json()
     if json:
         print_json(payload)

@@ -44,6 +44,7 @@ __all__ = [
     "read_checkpoint",
     "register_model_kind",
     "save_policy",
+    "save_tensors",
     "versions",
 ]
 
@@ -128,6 +129,16 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def save_tensors(state: Any, path: str | os.PathLike[str]) -> None:
+    """``torch.save`` through a Python file, so a failed write (a full disk) is an ``OSError``
+    naming ``path`` rather than torch's ``RuntimeError`` from its own writer."""
+    try:
+        with open(path, "wb") as f:
+            torch.save(state, f)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(path)) from None
+
+
 def save_policy(
     directory: str | os.PathLike[str],
     model: nn.Module,
@@ -166,7 +177,7 @@ def save_policy(
     }
     text = json.dumps(doc, indent=2, allow_nan=False)  # fail before touching the weights
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    _atomic_write(d / WEIGHTS_FILE, lambda p: torch.save(state, p))
+    _atomic_write(d / WEIGHTS_FILE, lambda p: save_tensors(state, p))
     _atomic_write(d / CONFIG_FILE, lambda p: p.write_text(text + "\n"))
     return d
 
@@ -186,6 +197,8 @@ def read_checkpoint(directory: str | os.PathLike[str]) -> CheckpointInfo:
         doc = json.loads(f.read_text())
     except (OSError, ValueError) as e:
         raise CheckpointError(f"{f} is unreadable: {e}") from None
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{f} is not a checkpoint config (a JSON object is expected)")
     if doc.get("format") != FORMAT:
         raise CheckpointError(
             f"{d} is not a crdagger policy checkpoint (format={doc.get('format')!r})"
@@ -195,6 +208,17 @@ def read_checkpoint(directory: str | os.PathLike[str]) -> CheckpointInfo:
             f"{d} has checkpoint format version {doc.get('format_version')!r}; this crdagger "
             f"reads version {FORMAT_VERSION}"
         )
+    for key, kind in (
+        ("model_config", dict),
+        ("obs_spec", dict),
+        ("action_spec", dict),
+        ("data", list),
+    ):
+        if key in doc and not isinstance(doc[key], kind):
+            raise CheckpointError(
+                f"{f}: {key} must be a JSON {'object' if kind is dict else 'list'}, "
+                f"got {type(doc[key]).__name__}"
+            )
     try:
         return CheckpointInfo(
             path=d,

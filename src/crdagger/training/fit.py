@@ -43,12 +43,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from crdagger.policies.checkpoint import save_tensors
+
 __all__ = [
     "BatchSource",
     "FitCallback",
     "FitConfig",
     "FitResult",
     "LossFn",
+    "FitStateError",
     "TensorBatches",
     "fit",
     "load_fit_state",
@@ -280,20 +283,42 @@ def _validate(model: nn.Module, data: BatchSource, loss_fn: LossFn, cfg: FitConf
     return total / max(n, 1)
 
 
+class FitStateError(ValueError):
+    """``last/state.pt`` is damaged, or holds something other than a fit state."""
+
+
+_STATE_KEYS = ("fit_config", "model", "optimizer", "scheduler", "step", "history")
+
+
 def load_fit_state(out_dir: str | Path) -> dict[str, Any] | None:
     """The resumable state in ``out_dir/last/state.pt`` (tensors and plain values only), or
-    ``None`` when the run never wrote one."""
+    ``None`` when the run never wrote one. A damaged file, or one holding anything but plain
+    values (a pickled object is never run), raises :class:`FitStateError` naming it."""
     f = Path(out_dir) / LAST_DIR / STATE_FILE
     if not f.is_file():
         return None
-    return torch.load(f, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(f, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncation, a foreign file, an object the safe loader refuses
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise FitStateError(
+            f"{f} is not a resumable training state ({first}); remove {f.parent} to restart "
+            "the run from step 0"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in _STATE_KEYS):
+        raise FitStateError(f"{f} is not a resumable training state (keys missing)")
+    return state
 
 
 def _save_state(out_dir: Path, state: dict[str, Any]) -> Path:
     d = out_dir / LAST_DIR
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{STATE_FILE}.tmp"
-    torch.save(state, tmp)
+    try:
+        save_tensors(state, tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # the previous state.pt stays as it was
+        raise
     tmp.replace(d / STATE_FILE)
     return d / STATE_FILE
 
