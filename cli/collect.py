@@ -90,10 +90,10 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from crdagger.data.errors import StoreError
-    from crdagger.data.store import EpisodeStore
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.runtime.episode import RuntimeConfig
     from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import log_collect, log_episode, log_policy, open_step, wrote_store
 
     try:
         cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode, runtime=RuntimeConfig(faults=faults))
@@ -101,10 +101,8 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
         fail(str(e))
     params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed}
     tracker = get_tracker(no_track=no_track)
-    with tracker.run(f"collect-{mode}-{t.name}", t.name, params=params, tags={"crdagger.step": "collect", "crdagger.task": t.name}) as mlrun:
-        for p in (pol, residual):
-            if p is not None and p not in ("expert", "degraded-expert"):
-                mlrun.use_model(p)
+    with open_step(tracker, "collect", t.name, name=f"collect-{mode}-{t.name}", params=params) as mlrun:
+        log_policy(mlrun, pol, residual)
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, disable=json) as progress:
             bar = progress.add_task(f"{t.name} {mode}", total=episodes)
             n_ok = n_corr = 0
@@ -117,7 +115,7 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
                 if mode in ("delta", "takeover"):
                     desc += f", {n_corr / (i + 1):.1f} corrections/episode"
                 progress.update(bar, advance=1, description=desc)
-                mlrun.log_metrics({"success": float(rec.success), "corrections": float(len(rec.meta.get("corrections", [])))}, step=i)
+                log_episode(mlrun, i, rec)
 
             try:
                 summary, ids = collect_to_store(t, cfg, out, on_episode=on_episode)
@@ -125,9 +123,9 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
                 fail(f"cannot write store {out}: {e}")
             except (RuntimeError, ValueError) as e:
                 fail(str(e))
-        rates = summary.rates()
-        mlrun.log_metrics({f"rate.{s}": k / n for s, (k, n, _, _) in rates.items()})
-        mlrun.log_output("dataset", str(out), digest=EpisodeStore.open(out).digest())
+        log_collect(mlrun, summary)
+        wrote_store(mlrun, out)
+    rates = summary.rates()
     payload = {
         "task": t.name, "mode": mode, "policy": cfg.spec.label, "cases": cfg.cases, "episodes": len(ids), "store": str(out),
         "episode_ids": ids, "faulted": _count_faulted(out, ids), "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,

@@ -34,6 +34,7 @@ def dagger(
     from crdagger.sim.tasks import get_task
     from crdagger.studies.dagger import DaggerConfig, run_dagger
     from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import open_parent
     from crdagger.training.fit import FitConfig
 
     task = task or workspace.default_task()
@@ -46,15 +47,9 @@ def dagger(
     except (ValueError, workspace.MissingStepError) as e:
         fail(str(e))
     tracker = get_tracker(no_track=no_track)
-    with tracker.parent(f"dagger-{task}", task, params={**asdict(cfg), "base": str(base)}, tags={"crdagger.step": "dagger", "crdagger.task": task}) as parent:
-
-        def run_step(name, params, fn):
-            if not json:
-                console.print(f"[bold]{name}[/] …")
-            with tracker.run(name, task, params=params, tags={"crdagger.step": name, "crdagger.task": task}, parent=parent) as run:
-                return fn(run)
-
-        results = run_dagger(cfg, Path(base), run_step=run_step)
+    with open_parent(tracker, "dagger", task, params={**asdict(cfg), "base": str(base)}) as parent:
+        note = None if json else (lambda name: console.print(f"[bold]{name}[/] …"))
+        results = run_dagger(cfg, Path(base), tracker, parent, on_step=note)
     rows = [{"round": r.round, "store": str(r.store), "model": str(r.model), "collect_success": r.collect_success, "corrections": r.corrections} for r in results]
     if json:
         print_json({"task": task, "base": str(base), "rounds": rows})

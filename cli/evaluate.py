@@ -79,6 +79,7 @@ def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_
     from crdagger.evaluation import EvalConfig, evaluate_arms
     from crdagger.runtime.policies import PolicySpec
     from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import log_eval, log_policy, open_step, wrote_store
 
     specs = [PolicySpec(pol, res)]
     if res is not None and base_arm:
@@ -86,19 +87,12 @@ def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_
     cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers)
     n = episodes or len(t.test_cases(case_seed=case_seed))
     params = {"task": t.name, "policy": pol, "residual": res, "episodes": n, "seed": seed, "case_seed": case_seed, "workers": workers}
-    with get_tracker(no_track=no_track).run(f"eval-{t.name}", t.name, params=params, tags={"crdagger.step": "eval", "crdagger.task": t.name}) as mlrun:
-        for p in (pol, res):
-            if p is not None and p not in ("expert", "degraded-expert"):
-                mlrun.use_model(p)
+    with open_step(get_tracker(no_track=no_track), "eval", t.name, params=params) as mlrun:
+        log_policy(mlrun, pol, res)
         with Progress(console=console, disable=quiet) as progress:
             bars = {s.label: progress.add_task(f"eval {s.label}", total=n) for s in specs}
             results = evaluate_arms(t, specs, cfg, out, on_episode=lambda spec, j, rec: progress.advance(bars[spec.label]))
-        arms = []
-        for i, (spec, r) in enumerate(zip(specs, results, strict=True)):
-            tab = r.table()
-            arms.append({"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")})
-            mlrun.log_table(tab, f"stagewise-{spec.label}.csv")
-            prefix = "policy" if i == 0 else "base_arm"
-            mlrun.log_metrics({f"{prefix}.{row['stage']}": row["rate"] for row in tab.to_dict("records")})
-        mlrun.log_output("dataset", str(out))
+        tables = log_eval(mlrun, results)  # the policy, then its matched base arm
+        wrote_store(mlrun, out)
+    arms = [{"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")} for spec, r, tab in zip(specs, results, tables, strict=True)]
     return {"task": t.name, "episodes": n, "store": str(out), "seed": seed, "case_seed": case_seed, "arms": arms}

@@ -7,7 +7,6 @@ Every report reads the workspace's latest matching stores unless told otherwise,
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -71,23 +70,6 @@ def _resolve(given: list[Path] | None, default: Any) -> list[Path]:
     return d if isinstance(d, list) else [d]
 
 
-def _metrics(summary: Any, prefix: str = "") -> dict[str, float]:
-    """Numbers of the summary as MLflow metrics (dotted keys, characters MLflow accepts)."""
-    out: dict[str, float] = {}
-    if isinstance(summary, dict):
-        for k, v in summary.items():
-            out.update(_metrics(v, f"{prefix}{k}."))
-    elif isinstance(summary, list):
-        for k, v in enumerate(summary):
-            out.update(_metrics(v, f"{prefix}{k}."))
-    elif isinstance(summary, bool):
-        pass
-    elif isinstance(summary, int | float):
-        key = re.sub(r"[^A-Za-z0-9_\-. :/]", "_", prefix[:-1])[:250]
-        out[key] = float(summary)
-    return out
-
-
 def _build(fn: Any, *args: Any, **kw: Any) -> Report:
     from crdagger.data.errors import StoreError
 
@@ -143,25 +125,17 @@ def _finish(
 
 def _log(report: Report, task: str, out_dir: Path, no_track: bool, params: dict) -> str | None:
     from crdagger.tracking import TrackingError, get_tracker
-    from crdagger.tracking import tags as T
+    from crdagger.tracking.step import log_report, open_step
 
-    tracker = get_tracker(no_track=no_track)
     try:
-        with tracker.run(
-            f"report-{report.name}-{task}",
-            experiment=task,
+        with open_step(
+            get_tracker(no_track=no_track),
+            "report",
+            task,
+            name=f"report-{report.name}-{task}",
             params={"report": report.name, **params},
-            tags={T.STEP: "report", T.TASK: task},
         ) as run:
-            for inp in report.inputs:
-                run.log_dataset(inp["path"], inp["digest"], inp["role"], context="evaluation")
-            for name, fig in report.figures.items():
-                run.log_figure(fig, f"{name}.png")
-            for name, df in report.tables.items():
-                run.log_table(df, f"{name}.csv")
-            run.log_dict(report.summary, "summary.json")
-            run.log_metrics(_metrics(report.summary))
-            run.log_output("report", out_dir)
+            log_report(run, report, out_dir)
             return run.run_id
     except TrackingError as e:
         err_console.print(f"[yellow]warning:[/] not logged ({e}); the report is in {out_dir}")

@@ -167,56 +167,17 @@ def residual_options(sampler=None, weight=None, window=None, strategy=None, head
 def _tracked_train(request, resume: bool, quiet: bool, no_track: bool):
     """Run the method as an MLflow run: params, loss metrics, the checkpoint and its lineage."""
     from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import FitMetrics, log_policy, log_train, open_step, read_stores
     from crdagger.training.methods import train as run_train
 
-    tracker = get_tracker(no_track=no_track)
-    params = request.to_json()
-    with tracker.run(f"train-{request.method}-{request.task}", request.task, params=params, tags={"crdagger.step": "train", "crdagger.task": request.task}) as mlrun:
-        for p in request.data:
-            mlrun.log_dataset(str(p), _digest(p), p.name, context="training")
-        if request.base is not None:
-            mlrun.use_model(str(request.base))
-        callbacks = [_Metrics(mlrun)] + ([] if quiet else [_Progress(request.method, request.task)])
+    with open_step(get_tracker(no_track=no_track), "train", request.task, name=f"train-{request.method}-{request.task}", params=request.to_json()) as mlrun:
+        read_stores(mlrun, request.data, context="training")
+        log_policy(mlrun, request.base)
+        callbacks = [FitMetrics(mlrun)] + ([] if quiet else [_Progress(request.method, request.task)])
         with callbacks[-1] if not quiet else _nullcontext():
             result = run_train(request, callbacks, resume=resume)
-        mlrun.log_metrics({"best_val_loss": result.fit.best_val_loss or float("nan"), "steps_per_s": result.fit.steps_per_s})
-        mlrun.log_output("model", str(result.out_dir))
-        for f in ("config.json", "loss.csv", "loss.png"):
-            if (result.out_dir / f).is_file():
-                mlrun.log_artifact(result.out_dir / f, subdir="checkpoint")
+        log_train(mlrun, result)
     return result
-
-
-def _digest(path: Path) -> str | None:
-    from crdagger.data.store import EpisodeStore
-
-    try:
-        return EpisodeStore.open(path).digest()
-    except Exception:
-        return None
-
-
-class _Metrics:
-    """Fit callback logging the loss curves to the run (batched by the tracker)."""
-
-    def __init__(self, run):
-        self.run = run
-
-    def on_start(self, info: dict[str, Any]) -> None:
-        return None
-
-    def on_step(self, step: int, metrics: dict[str, float]) -> None:
-        if step % 10 == 0:
-            self.run.log_metrics({"train_loss": metrics["loss"]}, step=step)
-
-    def on_eval(self, step: int, metrics: dict[str, float]) -> None:
-        self.run.log_metrics({k: v for k, v in metrics.items() if v == v}, step=step)
-
-    def on_checkpoint(self, step: int, path: Path) -> None:
-        return None
-
-    def on_end(self, result: Any) -> None:
-        return None
 
 
 class _nullcontext:

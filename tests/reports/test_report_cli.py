@@ -208,7 +208,7 @@ def test_report_is_logged_as_an_mlflow_run(filled, tmp_path, monkeypatch):
     assert run.data.tags["crdagger.task"] == "gear-insert"
     assert run.data.tags["crdagger.output.report"] == str(filled / "reports" / "stagewise")
     assert run.data.params["report"] == "stagewise"
-    assert run.data.metrics["tasks.gear-insert.base.stages.a.rate"] == 1.0
+    assert run.data.metrics["report.tasks.gear-insert.base.stages.a.rate"] == 1.0
     arts = {a.path for a in client.list_artifacts(d["run_id"])}
     assert {"stagewise.png", "stagewise.csv", "summary.json"} <= arts
     assert [i.dataset.name for i in run.inputs.dataset_inputs] == ["evaluation"]

@@ -9,12 +9,25 @@ store and model are kept.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from crdagger import workspace
 from crdagger.runtime.episode import RuntimeConfig
+from crdagger.tracking import NullTracker, Tracker
+from crdagger.tracking import tags as T
+from crdagger.tracking.base import ParentLike
+from crdagger.tracking.step import (
+    FitMetrics,
+    log_collect,
+    log_policy,
+    log_train,
+    open_step,
+    read_stores,
+    wrote_store,
+)
 from crdagger.training.fit import FitConfig
 from crdagger.training.request import ResidualOptions
 
@@ -61,17 +74,47 @@ class RoundResult:
 def run_dagger(
     cfg: DaggerConfig,
     base: Path,
-    run_step: Callable | None = None,
+    tracker: Tracker | None = None,
+    parent: ParentLike = None,
+    *,
+    name_prefix: str = "",
+    tags: Mapping[str, Any] | None = None,
     on_episode: Callable | None = None,
+    on_step: Callable[[str], None] | None = None,
+    run_step: Callable | None = None,
 ) -> list[RoundResult]:
-    """Run the rounds. ``run_step(name, params, fn)`` wraps each step (the CLI and studies pass
-    one that opens an MLflow child run); ``fn(run)`` receives that run (or None)."""
+    """Run the rounds; each round's collection and training is a tracked step (a child of
+    ``parent`` in ``tracker``, named ``<name_prefix>dagger-round<r>-collect|train``, with
+    ``tags`` and ``crdagger.round``; no tracker: nothing is logged). ``on_step(name)`` is called
+    as each step starts.
+
+    ``run_step(name, params, fn)`` is the older hook (the ablation jobs' until they pass
+    ``tracker``/``parent``): it opens the run itself and calls ``fn(run)``.
+    """
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.sim.tasks import get_task
     from crdagger.training.methods import TrainRequest, train
 
     task = get_task(cfg.task)
-    run_step = run_step or (lambda name, params, fn: fn(None))
+    tracker = tracker or NullTracker()
+
+    def step(kind: str, r: int, params: dict, fn: Callable):
+        name = f"dagger-round{r}-{kind}"
+        if on_step is not None:
+            on_step(name)
+        if run_step is not None:
+            return run_step(name, params, fn)
+        with open_step(
+            tracker,
+            kind,
+            task.name,
+            name=name_prefix + name,
+            params=params,
+            tags={T.ROUND: r, **(tags or {})},
+            parent=parent,
+        ) as run:
+            return fn(run)
+
     results: list[RoundResult] = []
     residual: Path | None = None
     stores: list[Path] = []
@@ -88,22 +131,15 @@ def run_dagger(
             runtime=cfg.runtime,
         )
 
-        def collect(run, ccfg=ccfg, store=store, n=n):
+        def collect(run, ccfg=ccfg, store=store):
+            log_policy(run, ccfg.policy, ccfg.residual)
             summary, _ = collect_to_store(task, ccfg, store, on_episode=on_episode)
-            if run is not None:
-                run.log_metrics(
-                    {
-                        "success": summary.rates()[task.stages[-1]][0] / n,
-                        "corrections": float(sum(summary.corrections)),
-                    }
-                )
-                run.log_output("dataset", str(store))
+            log_collect(run, summary)
+            wrote_store(run, store)
             return summary
 
-        summary = run_step(
-            f"dagger-round{r}-collect",
-            {"round": r, "episodes": n, "residual": str(residual)},
-            collect,
+        summary = step(
+            "collect", r, {"round": r, "episodes": n, "residual": str(residual)}, collect
         )
         stores.append(store)
         data = tuple(stores) if cfg.cumulative else (store,)
@@ -119,13 +155,13 @@ def run_dagger(
         )
 
         def fit(run, req=req):
-            res = train(req)
-            if run is not None:
-                run.log_metrics({"best_val_loss": res.fit.best_val_loss or float("nan")})
-                run.log_output("model", str(res.out_dir))
+            read_stores(run, req.data, context="training")
+            log_policy(run, req.base)
+            res = train(req, [FitMetrics(run)])
+            log_train(run, res)
             return res
 
-        run_step(f"dagger-round{r}-train", {"round": r, "data": [str(p) for p in data]}, fit)
+        step("train", r, {"round": r, "data": [str(p) for p in data]}, fit)
         residual = out
         k = summary.rates()[task.stages[-1]][0]
         results.append(RoundResult(r, store, out, k / n, sum(summary.corrections)))

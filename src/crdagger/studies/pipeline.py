@@ -175,12 +175,23 @@ def run_pipeline(
 
     ``on_step(step, message)`` reports step starts/ends; ``on_progress(step, done, total)``
     counts episodes within the collection and evaluation steps."""
-    from crdagger.data.store import EpisodeStore
     from crdagger.evaluation import EvalConfig, evaluate_arms
     from crdagger.reports.stagewise import stagewise_success
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.runtime.policies import PolicySpec
     from crdagger.sim.tasks import get_task
+    from crdagger.tracking.step import (
+        FitMetrics,
+        log_collect,
+        log_eval,
+        log_policy,
+        log_report,
+        log_train,
+        open_parent,
+        open_step,
+        read_stores,
+        wrote_store,
+    )
     from crdagger.training.fit import FitConfig
     from crdagger.training.methods import TrainRequest, train
 
@@ -201,30 +212,22 @@ def run_pipeline(
     if state.parent_run_id is not None:
         parent_ctx = tracker.resume(state.parent_run_id)  # a resumed pipeline keeps its parent run
     else:
-        parent_ctx = tracker.parent(
-            f"pipeline-{task.name}",
-            task.name,
-            params=asdict(cfg),
-            tags={"crdagger.step": "pipeline", "crdagger.task": task.name},
-        )
+        parent_ctx = open_parent(tracker, "pipeline", task.name, params=asdict(cfg))
     with parent_ctx as parent:
         state.parent_run_id = parent.run_id
         state.save()
 
-        def step(name: str, fn):
+        def step(name: str, kind: str, fn):
             if name in out:
                 note(name, f"done earlier → {out[name]['path']}")
                 return
             note(name, "running")
-            with tracker.run(
-                f"{name}-{task.name}",
+            with open_step(
+                tracker,
+                kind,
                 task.name,
+                name=f"{name}-{task.name}",
                 params={"step": name, **asdict(cfg)},
-                tags={
-                    "crdagger.step": name,
-                    "crdagger.task": task.name,
-                    "crdagger.parent_step": "pipeline",
-                },
                 parent=parent,
             ) as run:
                 path, summary = fn(run)
@@ -240,13 +243,14 @@ def run_pipeline(
                 p,
                 on_episode=counter("demos", cfg.demos),
             )
-            run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
+            log_collect(run, s)
+            wrote_store(run, p)
             return p, {"success": s.rates()[task.stages[-1]][0] / cfg.demos}
 
         def base(run):
             d = Path(out["demos"]["path"])
             o = workspace.new_model_dir(task.name, "base")
-            run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
+            read_stores(run, [d], context="training")
             r = train(
                 TrainRequest(
                     method="base",
@@ -254,12 +258,14 @@ def run_pipeline(
                     data=(d,),
                     out_dir=o,
                     fit=FitConfig(epochs=cfg.base_epochs, lr=cfg.base_lr, seed=cfg.seed),
-                )
+                ),
+                [FitMetrics(run)],
             )
-            run.log_output("model", str(o))
+            log_train(run, r)
             return o, {"best_val_loss": r.fit.best_val_loss, "wall_s": r.fit.wall_s}
 
         def evaluate(run, specs, kind, labels):
+            log_policy(run, specs[0].base, specs[0].residual)
             p = workspace.new_store_path(task.name, "evaluations")
             n = cfg.eval_episodes or len(task.test_cases())
             results = evaluate_arms(
@@ -269,22 +275,18 @@ def run_pipeline(
                 p,
                 on_episode=counter(kind, n * len(specs)),
             )
-            summary = {}
-            for i, (label, r) in enumerate(zip(labels, results, strict=True)):
-                tab = r.table()
-                arm = "policy" if i == 0 else "base_arm"  # metric names: no checkpoint names
-                run.log_table(tab, f"stagewise-{arm}.csv")
-                summary[label] = {row["stage"]: row["rate"] for row in tab.to_dict("records")}
-                run.log_metrics(
-                    {f"{kind}.{arm}.{row['stage']}": row["rate"] for row in tab.to_dict("records")}
-                )
-            run.log_output("dataset", str(p))
+            tables = log_eval(run, results)  # the policy, then its matched base arm
+            wrote_store(run, p)
+            summary = {
+                label: {row["stage"]: row["rate"] for row in tab.to_dict("records")}
+                for label, tab in zip(labels, tables, strict=True)
+            }
             return p, summary
 
         def corrections(run):
             p = workspace.new_store_path(task.name, "corrections")
             base_dir = out["base"]["path"]
-            run.use_model(base_dir)
+            log_policy(run, base_dir)
             s, _ = collect_to_store(
                 task,
                 CollectConfig(
@@ -297,7 +299,8 @@ def run_pipeline(
                 p,
                 on_episode=counter("corrections", cfg.corrections),
             )
-            run.log_output("dataset", str(p), digest=EpisodeStore.open(p).digest())
+            log_collect(run, s)
+            wrote_store(run, p)
             return p, {
                 "success": s.rates()[task.stages[-1]][0] / cfg.corrections,
                 "corrections": sum(s.corrections),
@@ -306,8 +309,8 @@ def run_pipeline(
         def residual(run):
             d, b = Path(out["corrections"]["path"]), Path(out["base"]["path"])
             o = workspace.new_model_dir(task.name, "compliant-residual")
-            run.log_dataset(str(d), EpisodeStore.open(d).digest(), d.name, context="training")
-            run.use_model(str(b))
+            read_stores(run, [d], context="training")
+            log_policy(run, b)
             r = train(
                 TrainRequest(
                     method="compliant-residual",
@@ -316,29 +319,31 @@ def run_pipeline(
                     out_dir=o,
                     base=b,
                     fit=FitConfig(epochs=cfg.residual_epochs, seed=cfg.seed),
-                )
+                ),
+                [FitMetrics(run)],
             )
-            run.log_output("model", str(o))
+            log_train(run, r)
             return o, {"best_val_loss": r.fit.best_val_loss, "n_train_samples": r.n_train_samples}
 
         def report(run):
             rep = stagewise_success([Path(out["eval"]["path"])])
             d = workspace.reports_dir() / "pipeline" / state.directory.name
-            files = rep.save(d)
-            for f in files.values():
-                run.log_artifact(f)
+            rep.save(d)
+            log_report(run, rep, d)
             rep.close()
             return d, rep.summary
 
-        step("demos", demos)
-        step("base", base)
+        step("demos", "collect", demos)
+        step("base", "train", base)
         step(
             "eval-base",
+            "eval",
             lambda run: evaluate(run, [PolicySpec(out["base"]["path"])], "eval-base", ["base"]),
         )
-        step("corrections", corrections)
-        step("residual", residual)
+        step("corrections", "collect", corrections)
+        step("residual", "train", residual)
         step(
+            "eval",
             "eval",
             lambda run: evaluate(
                 run,
@@ -350,5 +355,5 @@ def run_pipeline(
                 ["base + compliant residual", "base"],
             ),
         )
-        step("report", report)
+        step("report", "report", report)
     return state

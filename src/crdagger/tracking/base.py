@@ -48,7 +48,7 @@ MAX_PARAM_VALUE_CHARS = 6000
 MAX_TAG_VALUE_CHARS = 8000
 MAX_KEY_CHARS = 250
 
-DatasetContext = Literal["training", "evaluation"]
+DatasetContext = Literal["training", "evaluation", "output"]
 OutputKind = Literal["dataset", "model", "report"]
 
 

@@ -5,13 +5,15 @@ Every name lives under ``crdagger.``; MLflow's own tags (``mlflow.parentRunId``,
 dotted names with backticks: ``tags.`crdagger.step` = 'train'``.
 
 Identity (set by the command that opens the run)
-    ``crdagger.step``      what the run did: collect | decompose | train | eval | report | ablate |
-                           pipeline (a study's parent run carries the study's step)
+    ``crdagger.step``      what the run did: collect | decompose | train | eval | report | dagger |
+                           ablate | pipeline (a parent run carries its study's step; its children
+                           the kind of step they are: a pipeline's "eval-base" step is an eval)
     ``crdagger.task``      the task name (``gear-insert``, ``book-flip``, ...)
     ``crdagger.role``      ``parent`` on a study/pipeline parent run (set by ``Tracker.parent``)
     ``crdagger.study``     on a parent and all its children: the study name
     ``crdagger.variant``   on a study child: the variant name (``post-onset``, ``retrain``, ...)
     ``crdagger.seed``      on a study child: the seed
+    ``crdagger.round``     on a DAgger round's collect and train runs: the round (0, 1, ...)
     ``crdagger.parent_step`` on a child: the ``crdagger.step`` of its parent (copied when the
                            child opens, so ``runs list`` can group without a join)
 
@@ -42,6 +44,7 @@ ROLE = "crdagger.role"
 STUDY = "crdagger.study"
 VARIANT = "crdagger.variant"
 SEED = "crdagger.seed"
+ROUND = "crdagger.round"
 PARENT_STEP = "crdagger.parent_step"
 
 OUTPUT_DATASET = "crdagger.output.dataset"
