@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
+from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig, ResidualGeometry
 
 
 def _batch(B=64, E=32, seed=0):
@@ -40,7 +40,14 @@ def test_each_head_learns_a_force_dependent_target(head):
     """A target that depends only on the wrench window: the force path must carry it."""
     torch.manual_seed(0)
     # A small instance keeps the test fast; the architecture is the same.
-    cfg = ResidualConfig(embed_dim=8, head=head, dropout=0.0, force_channels=(8, 16, 16, 32, 64), hidden=64, flow_width=32)
+    cfg = ResidualConfig(
+        embed_dim=8,
+        head=head,
+        dropout=0.0,
+        force_channels=(8, 16, 16, 32, 64),
+        hidden=64,
+        flow_width=32,
+    )
     m = CompliantResidualPolicy(cfg)
     emb, poses, wrench = _batch(B=256, E=8)
     target = torch.zeros(256, 5, 15)
@@ -76,7 +83,11 @@ def test_bad_config_and_missing_force():
     with pytest.raises(ValueError, match="unknown head"):
         ResidualConfig(embed_dim=8, head="tree")
     with pytest.raises(ValueError, match="force_window"):
-        ResidualConfig(embed_dim=8, force_window=20)
+        ResidualConfig(embed_dim=8, geometry=ResidualGeometry(force_window=20))
+    with pytest.raises(ValueError, match="wrench_stride"):
+        ResidualGeometry(wrench_stride=0)
+    with pytest.raises(ValueError, match="whole number"):
+        ResidualGeometry(frame_dt_s=1 / 37).query_ticks(0.002)
     m = CompliantResidualPolicy(ResidualConfig(embed_dim=8))
     emb, poses, _ = _batch(B=2, E=8)
     with pytest.raises(ValueError, match="wrench"):

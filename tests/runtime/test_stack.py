@@ -19,11 +19,18 @@ def setup():
     torch.manual_seed(0)
     task = get_task("gear-insert")
     case = task.test_case(0)
-    model = DiffusionPolicy(DiffusionConfig(obs_dim=task.obs_dim, down_dims=(16, 32), encoder_hidden=(32,), embed_dim=16))
+    model = DiffusionPolicy(
+        DiffusionConfig(
+            obs_dim=task.obs_dim, down_dims=(16, 32), encoder_hidden=(32,), embed_dim=16
+        )
+    )
     # Normalisers from plausible data: observations and poses around the case's start.
     physics = task.make_physics(case)
     task.reset(physics, np.random.default_rng(0))
-    obs = torch.tensor(np.stack([task.observe(physics, np.random.default_rng(k)) for k in range(8)]), dtype=torch.float32)
+    obs = torch.tensor(
+        np.stack([task.observe(physics, np.random.default_rng(k)) for k in range(8)]),
+        dtype=torch.float32,
+    )
     p9 = torch.tensor(geometry.matrix_to_pose9(physics.robot.tcp_pose()), dtype=torch.float32)
     act = p9 + 0.002 * torch.randn(64, 32, 9)
     model.fit_normalizers(obs[:, None].repeat(1, 2, 1), act)
@@ -44,7 +51,9 @@ def test_rates_are_1hz_50hz_500hz(setup):
     task, case, base = setup
     residual = _zero_residual(16)
     stack = PolicyStack(base, residual, seed=3)
-    rec = run_episode(task, case, stack, seed=3, config=RuntimeConfig(duration_s=3.0, check_health=False))
+    rec = run_episode(
+        task, case, stack, seed=3, config=RuntimeConfig(duration_s=3.0, check_health=False)
+    )
     assert len(rec.streams["robot"]["t"]) == 1500  # 500 Hz
     assert stack.n_residual_calls == 150  # 50 Hz over 3 s
     assert stack.n_base_calls == 3  # a re-plan every 12 x 100 ms = 1.2 s: at 0, 1.2, 2.4 s
@@ -61,11 +70,16 @@ def test_zero_residual_leaves_the_base_bit_identical(setup):
         np.testing.assert_array_equal(a.streams["robot"][k], b.streams["robot"][k])
 
 
-def test_rates_are_validated():
+def test_rates_are_validated(setup):
+    import dataclasses
+
+    _, _, base = setup
+    r = _zero_residual(16)
+    r.geometry = dataclasses.replace(r.geometry, frame_dt_s=1 / 37)  # not whole 2 ms ticks
     with pytest.raises(ValueError, match="whole number"):
-        StackRates(residual_hz=37.0)
+        PolicyStack(base, r)
     with pytest.raises(ValueError):
-        StackRates(wrench_stride=0)
+        StackRates(control_dt_s=0.0)
 
 
 def test_nan_force_samples_are_held_not_propagated():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -126,3 +127,37 @@ def test_residual_options_are_typed_validated_and_read_old_requests(tmp_path):
     assert r.options.sampler.kind == "uniform" and r.options.head == "flow"
     assert TrainRequest.from_json(r.to_json()) == r
     assert TrainRequest.from_json({**old, "options": {}}).options is None
+
+
+def test_the_sample_geometry_is_stored_in_the_checkpoint_and_used_at_deployment(
+    home, residual_inputs
+):
+    """A non-default geometry reaches the dataset builder, the checkpoint, the runner and the
+    stack; a checkpoint from before the geometry loads with the old defaults."""
+    from crdagger.policies.checkpoint import read_checkpoint
+    from crdagger.policies.residual import ResidualConfig, ResidualGeometry
+    from crdagger.policies.residual_runner import ResidualRunner
+    from crdagger.training.residual import ResidualTrainConfig, ensure_labels, train_residual
+
+    corr, base = residual_inputs
+    g = ResidualGeometry(horizon=3, pose_history=2, pose_history_stride=2, wrench_stride=2)
+    store = ensure_labels(corr, "whole-episode", 20.0)
+    fit = FitConfig(max_steps=2, batch_size=16)
+    cfg = ResidualTrainConfig(fit=fit, geometry=g)
+    train_residual([store], base, home / "g", cfg, "synthetic")
+    info = read_checkpoint(home / "g")
+    assert ResidualConfig.from_json(info.model_config).geometry == g
+    assert info.action_spec["horizon"] == 3
+    runner = ResidualRunner.load(home / "g")
+    assert runner.geometry == g
+    deltas, wrenches = runner.predict(
+        np.zeros(runner.model.config.embed_dim), np.tile(IDENTITY, (2, 1)), np.zeros((32, 6))
+    )
+    assert deltas.shape == (3, 4, 4) and wrenches.shape == (3, 6)
+
+    old = {k: v for k, v in info.model_config.items() if k != "geometry"}
+    old.update(horizon=5, pose_history=3, force_window=32)  # the flat keys of old configs
+    assert ResidualConfig.from_json(old).geometry == ResidualGeometry()
+
+
+IDENTITY = [0, 0, 0, 1, 0, 0, 0, 1, 0.0]

@@ -39,6 +39,54 @@ HEADS: tuple[str, ...] = ("mlp", "gaussian", "flow")
 IDENTITY_POSE9 = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
+@dataclass(frozen=True)
+class ResidualGeometry:
+    """Where one residual sample's inputs and outputs sit in time — one declaration, stored in
+    the checkpoint (inside ``model_config``) and read by the dataset builder
+    (:mod:`crdagger.training.residual_data`), the runner and the runtime stack, so training and
+    deployment cannot disagree. The defaults are the authors' (DESIGN.md §5)."""
+
+    horizon: int = 5
+    """Output frames per query."""
+    frame_dt_s: float = 0.02
+    """Spacing of the output frames, and the query period (50 Hz)."""
+    pose_history: int = 3
+    """Measured poses per input (the query's and earlier ones)."""
+    pose_history_stride: int = 1
+    """Pose-history samples are this many query periods apart."""
+    force_window: int = 32
+    """Contact-wrench samples per input."""
+    wrench_stride: int = 4
+    """Force-window samples are this many 500 Hz control ticks apart (~250 ms over 32)."""
+
+    def __post_init__(self):
+        for name in (
+            "horizon",
+            "pose_history",
+            "pose_history_stride",
+            "force_window",
+            "wrench_stride",
+        ):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.frame_dt_s) and self.frame_dt_s > 0):
+            raise ValueError(f"frame_dt_s must be > 0, got {self.frame_dt_s}")
+
+    def query_ticks(self, dt_s: float) -> int:
+        """The query period in ``dt_s`` control ticks (500 Hz rows): 10 at the defaults.
+        ValueError when it is not a whole number."""
+        ratio = self.frame_dt_s / dt_s
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(
+                f"the residual period {self.frame_dt_s:g} s must be a whole number of "
+                f"{dt_s:g} s control ticks"
+            )
+        return int(round(ratio))
+
+
+_GEOMETRY_KEYS = ("horizon", "pose_history", "force_window")  # flat in configs before geometry
+
+
 @dataclass
 class ResidualConfig:
     embed_dim: int
@@ -46,10 +94,9 @@ class ResidualConfig:
     use_force: bool = True
     """False is the paper's "Residual Policy" ablation: no force input, no wrench output."""
     head: Head = "mlp"
-    force_window: int = 32
+    geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
+    """Input and output sizes and timing (horizon, pose history, force window, strides)."""
     force_channels: tuple[int, ...] = (16, 32, 64, 128, 768)
-    pose_history: int = 3
-    horizon: int = 5
     hidden: int = 256
     depth: int = 3
     dropout: float = 0.1
@@ -61,8 +108,10 @@ class ResidualConfig:
     def __post_init__(self):
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
-        if self.embed_dim < 1 or self.horizon < 1 or self.pose_history < 1:
-            raise ValueError("embed_dim, horizon and pose_history must be >= 1")
+        if isinstance(self.geometry, dict):
+            self.geometry = ResidualGeometry(**self.geometry)
+        if self.embed_dim < 1:
+            raise ValueError("embed_dim must be >= 1")
         if self.use_force and self.force_window != 2 ** len(self.force_channels):
             raise ValueError(
                 f"force_window {self.force_window} must be 2**(number of conv layers) = "
@@ -74,11 +123,29 @@ class ResidualConfig:
     def action_dim(self) -> int:
         return 15 if self.use_force else 9
 
+    # The network's sizes, read from the geometry.
+    @property
+    def horizon(self) -> int:
+        return self.geometry.horizon
+
+    @property
+    def pose_history(self) -> int:
+        return self.geometry.pose_history
+
+    @property
+    def force_window(self) -> int:
+        return self.geometry.force_window
+
     def to_json(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict) -> ResidualConfig:
+        """Also reads configs from before the geometry: their flat horizon, pose_history and
+        force_window, the rest at the defaults (which is what those checkpoints used)."""
+        d = dict(d)
+        if "geometry" not in d:
+            d["geometry"] = {k: d.pop(k) for k in _GEOMETRY_KEYS if k in d}
         return cls(**d)
 
 
@@ -117,7 +184,14 @@ class _FlowHead(nn.Module):
         self.cond = nn.Linear(d_feat, w)
         self.time = nn.Sequential(nn.Linear(16, w), nn.GELU(), nn.Linear(w, w))
         self.pos = nn.Parameter(torch.zeros(1, cfg.horizon, w))
-        layer = nn.TransformerEncoderLayer(w, nhead=4, dim_feedforward=2 * w, dropout=cfg.dropout, batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            w,
+            nhead=4,
+            dim_feedforward=2 * w,
+            dropout=cfg.dropout,
+            batch_first=True,
+            norm_first=True,
+        )
         self.blocks = nn.TransformerEncoder(layer, cfg.flow_layers, enable_nested_tensor=False)
         self.out = nn.Linear(w, cfg.action_dim)
 
@@ -159,7 +233,9 @@ class CompliantResidualPolicy(nn.Module):
 
     # -- normalisation -------------------------------------------------------------------
     @torch.no_grad()
-    def fit_normalizer(self, poses: torch.Tensor, actions: torch.Tensor, wrench: torch.Tensor | None = None) -> None:
+    def fit_normalizer(
+        self, poses: torch.Tensor, actions: torch.Tensor, wrench: torch.Tensor | None = None
+    ) -> None:
         """Mean/std from training tensors; a floor keeps near-constant dimensions finite."""
         self.pose_mean.copy_(poses.reshape(-1, 9).mean(0))
         self.pose_std.copy_(poses.reshape(-1, 9).std(0).clamp_min(1e-3))
@@ -190,7 +266,13 @@ class CompliantResidualPolicy(nn.Module):
     # -- training and inference ----------------------------------------------------------
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None):
         """The fit loop's interface: ``(loss, {name: value})`` on a batch dict."""
-        loss = self.loss(batch["embedding"], batch["poses"], batch.get("wrench"), batch["actions"], generator=generator)
+        loss = self.loss(
+            batch["embedding"],
+            batch["poses"],
+            batch.get("wrench"),
+            batch["actions"],
+            generator=generator,
+        )
         return loss, {"loss": float(loss.detach())}
 
     def loss(self, embedding, poses, wrench, actions, weight=None, generator=None) -> torch.Tensor:
@@ -216,7 +298,9 @@ class CompliantResidualPolicy(nn.Module):
         return per.mean() if weight is None else (per * weight).sum() / weight.sum()
 
     @torch.no_grad()
-    def predict(self, embedding, poses, wrench=None, generator: torch.Generator | None = None) -> torch.Tensor:
+    def predict(
+        self, embedding, poses, wrench=None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """``(B, H, A)`` unnormalised actions. The Gaussian head samples when a generator is
         given (the paper samples) and returns the mean otherwise; flow always integrates from
         noise drawn from ``generator`` (seed it for reproducible rollouts)."""

@@ -1,9 +1,10 @@
 """The residual at deployment: numpy in, poses out, plus its checkpoint format.
 
-A residual checkpoint is a regular policy checkpoint (``kind = "residual"``) whose config.json
-also records the timing the labels were made with (``residual_timing``: look-ahead, frame
-spacing, pose-history stride) and the base checkpoint it was trained on top of
-(``base_checkpoint``): a residual is only meaningful over that base.
+A residual checkpoint is a regular policy checkpoint (``kind = "residual"``) whose
+``model_config`` holds the sample geometry (:class:`~crdagger.policies.residual.ResidualGeometry`:
+horizon, pose history, force window, strides, frame spacing) and whose config.json also records
+the look-ahead the labels were made with (``residual_timing``) and the base checkpoint it was
+trained on top of (``base_checkpoint``): a residual is only meaningful over that base.
 """
 
 from __future__ import annotations
@@ -17,50 +18,50 @@ import torch
 
 from crdagger import geometry
 from crdagger.policies.checkpoint import CheckpointError, load_policy, read_checkpoint
-from crdagger.policies.residual import CompliantResidualPolicy
+from crdagger.policies.residual import CompliantResidualPolicy, ResidualGeometry
 
 
 @dataclass(frozen=True)
 class ResidualTiming:
-    """How inputs and labels line up in time (shared by the dataset and the runtime)."""
+    """When the residual's output frames are meant to be reached."""
 
     lookahead_s: float
     """The decomposition look-ahead L: frame k is executed L before its label time."""
-    frame_dt_s: float = 0.02
-    """Spacing of the 5 output frames (the residual's 50 Hz period)."""
-    pose_history_stride: int = 1
-    """Pose-history samples are this many residual periods apart."""
-    wrench_stride: int = 4
-    """Force-window samples are this many 500 Hz rows apart."""
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> ResidualTiming:
+        # Checkpoints from before the sample geometry also held its frame spacing and strides
+        # here (always the defaults, which the geometry now declares).
+        return cls(lookahead_s=float(d["lookahead_s"]))
 
 
 class ResidualRunner:
     """Implements :class:`crdagger.runtime.stack.ResidualModel` for a trained residual."""
 
-    def __init__(self, model: CompliantResidualPolicy, timing: ResidualTiming, seed: int = 0, info=None):
+    def __init__(
+        self, model: CompliantResidualPolicy, timing: ResidualTiming, seed: int = 0, info=None
+    ):
         self.model = model.eval()
         self.timing = timing
         self.info = info
-        c = model.config
-        self.horizon = c.horizon
-        self.use_force = c.use_force
-        self.force_window = c.force_window
-        self.pose_history = c.pose_history
-        self.frame_dt_s = timing.frame_dt_s
+        self.geometry: ResidualGeometry = model.config.geometry
+        self.use_force = model.config.use_force
         self.lookahead_s = timing.lookahead_s
-        self.pose_history_stride = timing.pose_history_stride
         self._gen = torch.Generator().manual_seed(seed)
 
     @classmethod
-    def load(cls, directory: str | os.PathLike[str], *, expect_task: str | None = None, seed: int = 0) -> ResidualRunner:
+    def load(
+        cls, directory: str | os.PathLike[str], *, expect_task: str | None = None, seed: int = 0
+    ) -> ResidualRunner:
         model = load_policy(directory, expect_task=expect_task, expect_kind="residual")
         info = read_checkpoint(directory)
-        if "residual_timing" not in info.raw:
+        timing = info.raw.get("residual_timing")
+        if not isinstance(timing, dict) or "lookahead_s" not in timing:
             raise CheckpointError(f"{directory} lacks residual_timing: not a residual checkpoint")
-        return cls(model, ResidualTiming(**info.raw["residual_timing"]), seed, info)  # type: ignore[arg-type]
+        return cls(model, ResidualTiming.from_json(timing), seed, info)  # type: ignore[arg-type]
 
     @property
     def base_checkpoint(self) -> Path | None:
@@ -70,7 +71,9 @@ class ResidualRunner:
     def reset(self, seed: int) -> None:
         self._gen.manual_seed(seed)
 
-    def predict(self, embedding: np.ndarray, poses9: np.ndarray, wrench: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def predict(
+        self, embedding: np.ndarray, poses9: np.ndarray, wrench: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(E,)``, ``(P, 9)``, ``(W, 6)`` -> deltas ``(H, 4, 4)`` and target wrenches ``(H, 6)``.
 
         A force window with non-finite samples is repaired by holding the last finite value
@@ -86,7 +89,7 @@ class ResidualRunner:
         gen = self._gen if self.model.config.head != "mlp" else None
         out = self.model.predict(emb, p, w, generator=gen)[0].double().numpy()
         deltas = geometry.pose9_to_matrix(out[:, :9])
-        wrenches = out[:, 9:] if self.use_force else np.zeros((self.horizon, 6))
+        wrenches = out[:, 9:] if self.use_force else np.zeros((self.geometry.horizon, 6))
         return deltas, wrenches
 
 

@@ -33,39 +33,24 @@ from crdagger.sim.tasks.base import Policy
 
 @dataclass
 class StackRates:
-    """Rates of the two policy loops; validated against the 500 Hz control period."""
+    """The control period the stack is called at. The residual's own timing (query period,
+    force-window stride, pose-history stride) comes from its sample geometry
+    (:class:`~crdagger.policies.residual.ResidualGeometry`), as it was trained."""
 
     control_dt_s: float = 0.002
-    residual_hz: float = 50.0
-    wrench_stride: int = 4
-    """The residual's force window takes every ``wrench_stride``-th 500 Hz sample (~250 ms
-    over 32 samples, as the authors)."""
 
     def __post_init__(self):
-        ratio = 1.0 / (self.residual_hz * self.control_dt_s)
-        if self.residual_hz <= 0 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(
-                f"residual rate {self.residual_hz} Hz must divide the control rate "
-                f"{1 / self.control_dt_s:g} Hz into a whole number of ticks"
-            )
-        if self.wrench_stride < 1:
-            raise ValueError(f"wrench_stride must be >= 1, got {self.wrench_stride}")
-
-    @property
-    def residual_every(self) -> int:
-        return int(round(1.0 / (self.residual_hz * self.control_dt_s)))
+        if not self.control_dt_s > 0:
+            raise ValueError(f"control_dt_s must be > 0, got {self.control_dt_s}")
 
 
 class ResidualModel(Protocol):
     """What the stack needs from a residual: numpy in, numpy out (see
     :class:`crdagger.policies.residual_runner.ResidualRunner`)."""
 
-    horizon: int
-    frame_dt_s: float
+    geometry: Any
+    """A :class:`~crdagger.policies.residual.ResidualGeometry`."""
     lookahead_s: float
-    pose_history: int
-    pose_history_stride: int
-    force_window: int
     use_force: bool
 
     def predict(
@@ -92,6 +77,8 @@ class PolicyStack(Policy):
         self.base = base
         self.residual = residual
         self.rates = rates or StackRates()
+        if residual is not None:  # validated once: a period the control loop cannot hit
+            self._query_every = residual.geometry.query_ticks(self.rates.control_dt_s)
         self.seed = seed
         self.done = False
         self.paused = False
@@ -114,15 +101,14 @@ class PolicyStack(Policy):
         self.residual_log: list[tuple[float, np.ndarray]] = []
         r = self.residual
         if r is not None:
+            g = r.geometry
             self._emb = None
-            n_w = r.force_window * self.rates.wrench_stride
-            self._wrench_ring = np.zeros((n_w, 6))
-            n_p = (r.pose_history - 1) * r.pose_history_stride + 1
-            self._pose_ring = np.zeros((n_p, 4, 4))
+            self._wrench_ring = np.zeros((g.force_window * g.wrench_stride, 6))
+            self._pose_ring = np.zeros(((g.pose_history - 1) * g.pose_history_stride + 1, 4, 4))
             self._pose_ring[:] = physics.robot.tcp_pose()
             self._res_t = -np.inf
-            self._res_delta = np.broadcast_to(np.eye(4), (r.horizon, 4, 4)).copy()
-            self._res_wrench = np.zeros((r.horizon, 6))
+            self._res_delta = np.broadcast_to(np.eye(4), (g.horizon, 4, 4)).copy()
+            self._res_wrench = np.zeros((g.horizon, 6))
         self._w_ref = np.zeros(6)
 
     def clear_commands(self) -> None:
@@ -159,20 +145,21 @@ class PolicyStack(Policy):
         if r is None:
             self._tick += 1
             return T_base, None
+        g = r.geometry
         k = self._tick
-        if k % self.rates.wrench_stride == 0:
+        if k % g.wrench_stride == 0:
             self._wrench_ring[:-1] = self._wrench_ring[1:]
             self._wrench_ring[-1] = robot.contact_wrench()
-        if k % self.rates.residual_every == 0:
+        if k % self._query_every == 0:
             self._pose_ring[:-1] = self._pose_ring[1:]
             self._pose_ring[-1] = robot.tcp_pose()
             self._query(t_s, T_base)
         self._tick += 1
         # The frame for t + L (see the module docstring), linearly between frames.
-        j = (t_s + r.lookahead_s - self._res_t) / r.frame_dt_s - 1.0
-        j = min(max(j, 0.0), r.horizon - 1.0)
+        j = (t_s + r.lookahead_s - self._res_t) / g.frame_dt_s - 1.0
+        j = min(max(j, 0.0), g.horizon - 1.0)
         i0 = int(j)
-        i1 = min(i0 + 1, r.horizon - 1)
+        i1 = min(i0 + 1, g.horizon - 1)
         a = j - i0
         D = (
             self._res_delta[i0]
@@ -184,14 +171,11 @@ class PolicyStack(Policy):
 
     def _query(self, t_s: float, T_base: np.ndarray) -> None:
         r = self.residual
+        g = r.geometry
         T_inv = geometry.invert(T_base)
-        idx = np.arange(r.pose_history) * r.pose_history_stride
+        idx = np.arange(g.pose_history) * g.pose_history_stride
         poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
-        wrench = (
-            self._wrench_ring[:: self.rates.wrench_stride][-r.force_window :]
-            if r.use_force
-            else None
-        )
+        wrench = self._wrench_ring[:: g.wrench_stride][-g.force_window :] if r.use_force else None
         self._res_delta, self._res_wrench = r.predict(self._emb, poses9, wrench)
         self._res_t = t_s
         self.n_residual_calls += 1

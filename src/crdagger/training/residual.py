@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from crdagger.policies.checkpoint import save_policy
-from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
+from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig, ResidualGeometry
 from crdagger.policies.residual_runner import ResidualTiming
 from crdagger.training.datasets import split_episodes
 from crdagger.training.fit import FitConfig, FitResult, TensorBatches, fit
@@ -33,6 +33,8 @@ class ResidualTrainConfig:
     method: str = "compliant-residual"
     options: ResidualOptions = field(default_factory=ResidualOptions)
     fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=60, warmup_steps=50, ema=False))
+    geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
+    """The sample geometry (stored in the checkpoint; the runtime reads it from there)."""
 
     def __post_init__(self):
         if self.method not in RESIDUAL_METHODS:
@@ -68,7 +70,9 @@ def train_residual(
                 )
             lookahead = float(la)
     opts = config.options
-    data_cfg = ResidualDataConfig(use_force=use_force, sampler=opts.sampler)
+    data_cfg = ResidualDataConfig(
+        use_force=use_force, geometry=config.geometry, sampler=opts.sampler
+    )
     data = build_residual_data(stores, base, data_cfg, task)
     episodes = sorted(set(data.episode.tolist()))
     train_eps, val_eps = split_episodes(episodes, config.fit.val_fraction, config.fit.seed)
@@ -81,7 +85,7 @@ def train_residual(
             embed_dim=int(data.embedding.shape[1]),
             use_force=use_force,
             head=opts.head,
-            horizon=data_cfg.horizon,
+            geometry=data_cfg.geometry,
         )
     )
     model.fit_normalizer(train.poses, train.actions, train.wrench)
@@ -98,8 +102,8 @@ def train_residual(
             method=config.method,
             seed=config.fit.seed,
             action_spec={
-                "horizon": data_cfg.horizon,
-                "dt_s": timing.frame_dt_s,
+                "horizon": data_cfg.geometry.horizon,
+                "dt_s": data_cfg.geometry.frame_dt_s,
                 "width": m.config.action_dim,
                 "fields": [["delta_pose9", 9]] + ([["target_wrench", 6]] if use_force else []),
             },

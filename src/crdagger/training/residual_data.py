@@ -27,6 +27,7 @@ import torch
 
 from crdagger import geometry
 from crdagger.data.samplers import SamplerConfig, sample_weights
+from crdagger.policies.residual import ResidualGeometry
 from crdagger.training.datasets import training_episodes
 
 ROBOT_FIELDS = ("t", "pose_meas", "pose_ref", "wrench_contact")
@@ -40,13 +41,10 @@ class ResidualDataError(ValueError):
 @dataclass
 class ResidualDataConfig:
     use_force: bool = True
-    horizon: int = 5
-    pose_history: int = 3
-    force_window: int = 32
-    rows_per_query: int = 10
-    """500 Hz rows per residual period (20 ms)."""
-    wrench_stride: int = 4
-    pose_history_stride: int = 1
+    geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
+    """Horizon, pose history, force window and strides: the residual's own, so samples are
+    built as the runtime stack builds its inputs (the rows per query follow from the robot
+    stream's rate)."""
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     include_faulted: bool = False
     """Also train on episodes collected under a sensor or controller fault (``meta.fault``)."""
@@ -71,8 +69,15 @@ class ResidualData:
     def subset(self, idx: np.ndarray) -> ResidualData:
         t = torch.as_tensor(idx)
         return ResidualData(
-            self.embedding[t], self.poses[t], None if self.wrench is None else self.wrench[t], self.actions[t],
-            self.episode[idx], self.times_s[idx], self.weights[idx], self.n_nan_masked, self.sources,
+            self.embedding[t],
+            self.poses[t],
+            None if self.wrench is None else self.wrench[t],
+            self.actions[t],
+            self.episode[idx],
+            self.times_s[idx],
+            self.weights[idx],
+            self.n_nan_masked,
+            self.sources,
         )
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -97,6 +102,8 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
     ``base``: a :class:`crdagger.policies.base.BasePolicy` (its encoder gives the embedding).
     Raises :class:`ResidualDataError` naming the store when labels or corrections are missing.
     """
+    g = cfg.geometry
+    rows_per_query = None
     emb, poses, wrench, actions, ep_ids, times, onsets = [], [], [], [], [], [], {}
     n_nan = 0
     sources = []
@@ -104,7 +111,9 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
         if store.task != task:
             raise ResidualDataError(f"store {store.path} holds task {store.task!r}, not {task!r}")
         if not store.has_labels():
-            raise ResidualDataError(f"store {store.path} has no labels: run `crdagger decompose {store.path}` first")
+            raise ResidualDataError(
+                f"store {store.path} has no labels: run `crdagger decompose {store.path}` first"
+            )
         info = store.labels_info() or {}
         reference = (info.get("config") or {}).get("reference", "pose_ref")
         n_before = len(actions)
@@ -114,7 +123,10 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
                 lab = store.read(i, "labels", LABEL_FIELDS)
             except Exception:  # episodes added after decomposition have no labels
                 continue
-            q = np.arange(0, len(lab["train"]), cfg.rows_per_query)
+            if rows_per_query is None:  # 10 at 500 Hz and the default 20 ms period
+                t_rob = store.read(i, "robot", ["t"])["t"]
+                rows_per_query = g.query_ticks(float(np.median(np.diff(t_rob))))
+            q = np.arange(0, len(lab["train"]), rows_per_query)
             q = q[lab["train"][q] == 1]
             if len(q) == 0:
                 continue
@@ -124,13 +136,20 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
             T_meas = geometry.pose7_to_matrix(rob["pose_meas"])
             T_base = _base_poses(store, i, rob["t"], rob["pose_ref"], reference)
             # Inputs at the query rows.
-            hist_rows = q[:, None] - cfg.rows_per_query * cfg.pose_history_stride * np.arange(cfg.pose_history)[::-1][None]
+            hist_rows = (
+                q[:, None]
+                - rows_per_query * g.pose_history_stride * np.arange(g.pose_history)[::-1][None]
+            )
             hist_rows = np.clip(hist_rows, 0, n - 1)
             rel = np.einsum("qij,qhjk->qhik", geometry.invert(T_base[q]), T_meas[hist_rows])
             poses.append(geometry.matrix_to_pose9(rel))
             if cfg.use_force:
-                last = q - q % cfg.wrench_stride
-                w_rows = np.clip(last[:, None] - cfg.wrench_stride * np.arange(cfg.force_window)[::-1][None], 0, n - 1)
+                last = q - q % g.wrench_stride
+                w_rows = np.clip(
+                    last[:, None] - g.wrench_stride * np.arange(g.force_window)[::-1][None],
+                    0,
+                    n - 1,
+                )
                 wrench.append(rob["wrench_contact"][w_rows])
             # Embeddings from the obs history at each query.
             j = np.searchsorted(obs["t"], rob["t"][q], side="right") - 1
@@ -139,7 +158,9 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
             h_rows = np.clip(j[:, None] - np.arange(To)[::-1][None], 0, None)
             emb.append(base.encode(obs["obs"][h_rows].astype(np.float32)))
             # Labels at the 5 frame times.
-            a_rows = np.clip(q[:, None] + cfg.rows_per_query * (np.arange(cfg.horizon)[None] + 1), 0, n - 1)
+            a_rows = np.clip(
+                q[:, None] + rows_per_query * (np.arange(g.horizon)[None] + 1), 0, n - 1
+            )
             a = lab["delta_pose9"][a_rows]
             if cfg.use_force:
                 a = np.concatenate([a, lab["wrench"][a_rows]], axis=-1)
@@ -172,6 +193,13 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
         raise ResidualDataError("every correction frame had non-finite inputs or labels")
     weights = sample_weights(t, ep, onsets, cfg.sampler)
     return ResidualData(
-        torch.from_numpy(E), torch.from_numpy(P), None if W is None else torch.from_numpy(W), torch.from_numpy(A),
-        ep, t, weights, n_nan, sources,
+        torch.from_numpy(E),
+        torch.from_numpy(P),
+        None if W is None else torch.from_numpy(W),
+        torch.from_numpy(A),
+        ep,
+        t,
+        weights,
+        n_nan,
+        sources,
     )
