@@ -19,8 +19,8 @@ def dagger(
     base: Annotated[Path | None, typer.Option(help="Base checkpoint (default: the latest base).")] = None,
     method: Annotated[str, typer.Option(help="compliant-residual | residual.")] = "compliant-residual",
     cumulative: Annotated[bool, typer.Option("--cumulative/--latest-only", help="Train each round on every round's data (default) or only the newest batch.")] = True,
-    sampler: Annotated[str, typer.Option(help="uniform | around-onset | post-onset.")] = "post-onset",
-    head: Annotated[str, typer.Option(help="mlp | gaussian | flow.")] = "mlp",
+    sampler: Annotated[str | None, typer.Option(help="uniform | around-onset | post-onset (default: post-onset).")] = None,
+    head: Annotated[str | None, typer.Option(help="mlp | gaussian | flow (default: mlp).")] = None,
     epochs: Annotated[int, typer.Option(help="Residual epochs per round.")] = 30,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log to MLflow.")] = False,
@@ -41,7 +41,7 @@ def dagger(
     try:
         get_task(task)
         base = base or workspace.latest_model(task, "base")
-        cfg = DaggerConfig(task=task, rounds=rounds, batch_size=batch_size, warmup=warmup, whole_episode=whole_episode, method=method, cumulative=cumulative, options=residual_options(sampler, 4.0, 0.3, None, head, "auto"), fit=FitConfig(epochs=epochs, seed=seed), seed=seed)
+        cfg = DaggerConfig(task=task, rounds=rounds, batch_size=batch_size, warmup=warmup, whole_episode=whole_episode, method=method, cumulative=cumulative, options=residual_options(sampler=sampler, head=head), fit=FitConfig(epochs=epochs, seed=seed), seed=seed)
     except KeyError as e:
         fail(str(e.args[0]))
     except (ValueError, workspace.MissingStepError) as e:
