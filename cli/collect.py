@@ -65,7 +65,10 @@ def collect(
     except KeyError as e:
         fail(str(e.args[0]))
     pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
-    out = out or workspace.new_store_path(t.name, KIND[mode])
+    try:
+        out = out or workspace.new_store_path(t.name, KIND[mode])
+    except OSError as e:
+        fail(f"cannot create a store under {workspace.data_dir()}: {e.strerror or e}")
     summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults)
     if json:
         print_json(payload)

@@ -234,6 +234,8 @@ def export_cmd(
         report = export_diffusion_policy(store, out, cfg)
     except (StoreError, ValueError) as e:
         fail(str(e))
+    except OSError as e:
+        fail(f"cannot write {e.filename or out}: {e.strerror or e}")
     if json:
         print_json(report.to_json())
         return

@@ -198,3 +198,20 @@ def test_info_prints_label_settings_without_float_noise(make_store, decompose_ap
     _ok(runner.invoke(decompose_app, [str(store.path), "--lookahead-ms", repr(la)]))
     text = " ".join(_ok(runner.invoke(data_cli.app, ["info", str(store.path)])).output.split())
     assert "look-ahead 52 ms" in text and "wrench window 1 s" in text, text
+
+
+def test_export_to_an_unwritable_path_is_a_clear_error(make_store, tmp_path):
+    # A path under a regular file cannot be created, even by root (chmod would not stop root).
+    store = make_store(1)
+    (tmp_path / "afile").write_text("x")
+    out = tmp_path / "afile" / "dp.zarr"
+    _bad(runner.invoke(data_cli.app, ["export", str(store.path), "--out", str(out)]), 2, "cannot write")
+
+
+def test_collect_in_an_unwritable_workspace_is_a_clear_error(tmp_path, monkeypatch):
+    from crdagger.cli.main import app
+
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path / "afile"))
+    r = runner.invoke(app, ["collect", "--mode", "expert", "--episodes", "1", "--no-track"])
+    _bad(r, 2, "cannot create a store under")
