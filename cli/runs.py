@@ -19,9 +19,6 @@ app = typer.Typer(
 
 Json = Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")]
 
-# Metrics shown first in the list's summary column (the paper's headline numbers).
-_KEY_METRICS = ("success_rate", "success", "loss", "val_loss")
-
 
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
@@ -29,9 +26,18 @@ def _fmt(v: Any) -> str:
     return "-" if v is None else str(v)
 
 
-def _key_values(metrics: dict[str, float], n: int = 3) -> str:
-    keys = sorted(metrics, key=lambda k: (not any(k.startswith(m) for m in _KEY_METRICS), k))
-    return "  ".join(f"{k}={_fmt(metrics[k])}" for k in keys[:n])
+def _result(metrics: dict[str, float]) -> str:
+    """A run's headline in a few characters: its success rate, else its validation loss (the
+    names of :mod:`crdagger.tracking.step`, then those of runs logged before it)."""
+    for key in ("eval.success", "collect.success", "success_rate"):
+        v = metrics.get(key)
+        if v is not None and v == v:
+            return f"{v:.0%} success"
+    for key in ("train.best_val_loss", "best_val_loss"):
+        v = metrics.get(key)
+        if v is not None and v == v:
+            return f"val {v:.3g}"
+    return "-"
 
 
 @app.command("list")
@@ -42,11 +48,13 @@ def list_cmd(
     limit: Annotated[int, typer.Option(min=1, help="Newest N runs.")] = 20,
     json: Json = False,
 ) -> None:
-    """Newest runs first: name, id, experiment, status, start time, step, key metrics."""
+    """Newest runs first: short id, status, start (UTC), name, headline result. Any unique
+    prefix of an id works in `runs show` and `runs compare`, which have the detail."""
+    from rich import box
     from rich.table import Table
 
     from crdagger.tracking import TrackingError, default_tracking_uri
-    from crdagger.tracking.query import FIRST_STEP_HINT, list_runs, pending
+    from crdagger.tracking.query import FIRST_STEP_HINT, SHORT_ID, list_runs, pending
 
     try:
         runs = list_runs(experiment=experiment, limit=limit)
@@ -59,23 +67,23 @@ def list_cmd(
     if not runs:
         console.print(f"no runs yet in {default_tracking_uri()}: {FIRST_STEP_HINT}")
     else:
-        table = Table(title=f"runs in {default_tracking_uri()}")
-        table.add_column("name")
-        table.add_column("run id", no_wrap=True)
-        for col in ("experiment", "status", "started (UTC)", "step", "key metrics"):
-            table.add_column(col)
+        # No borders and one space between columns (as `git log --oneline`): at 80 columns a
+        # 36-character name still fits beside the id, status, time and result.
+        table = Table(box=box.SIMPLE_HEAD, show_edge=False, padding=0)
+        for col in ("id", "status", "started", "name", "result"):
+            table.add_column(col, no_wrap=col != "name", overflow="fold")
         colour = {"FINISHED": "green", "FAILED": "red", "RUNNING": "yellow", "KILLED": "red"}
         for r in runs:
             st = r["status"]
+            started = (r["start_time"] or "-").replace("T", " ")[5:16] if r["start_time"] else "-"
             table.add_row(
-                r["name"] or "-",
-                r["run_id"],
-                r["experiment"],
-                f"[{colour.get(st, 'white')}]{st}[/]",
-                (r["start_time"] or "-").replace("+00:00", "").replace("T", " "),
-                r["step"] or "-",
-                _key_values(r["metrics"]),
+                r["run_id"][:SHORT_ID],
+                Text(st, style=colour.get(st, "")),
+                started,
+                Text(r["name"] or "-"),
+                _result(r["metrics"]),
             )
+        console.print(Text(f"runs in {default_tracking_uri()} (times UTC)"), soft_wrap=True)
         console.print(table)
     _warn_pending(waiting)
 

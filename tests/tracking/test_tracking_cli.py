@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -96,7 +98,8 @@ def test_list(pipeline):
     assert by_name["train"]["status"] == "FINISHED" and by_name["train"]["step"] == "train"
     assert len(json.loads(_ok(["runs", "list", "--limit", "2", "--json"]).stdout)["runs"]) == 2
     out = _ok(["runs", "list"]).output
-    assert pipeline["train"] in out and "eval-s1" in out and "success_rate=0.75" in out
+    assert pipeline["train"][:8] in out and pipeline["train"] not in out  # short ids
+    assert "eval-s1" in out and "75% success" in out  # success_rate: a name from before
     _err(["runs", "list", "--experiment", "nope"], "no experiment 'nope'", "gear-insert")
 
 
@@ -179,3 +182,98 @@ def test_ui_dry_run(workspace, monkeypatch):
     _err(["ui", "--port", "0", "--dry-run"], "port must be in 1..65535")
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://tracking.example:5000")
     _err(["ui", "--dry-run"], "is a tracking server", "open it in a browser")
+
+
+def _list_at(columns: int, home: Path) -> str:
+    """``crdagger runs list`` as a terminal of ``columns`` would show it (a real process)."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    r = subprocess.run(
+        [sys.executable, "-m", "crdagger.cli.main", "runs", "list"],
+        env={**env, "COLUMNS": str(columns), "CRDAGGER_HOME": str(home)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+@pytest.mark.parametrize("columns", [80, 120])
+def test_list_fits_the_terminal_with_short_ids(workspace, columns):
+    tr = MlflowTracker()
+    ids = {}
+    for name, status, metrics in (
+        ("train-compliant-residual-gear-insert", None, {"train.best_val_loss": 0.01234}),
+        ("collect-expert-book-flip", None, {"collect.success": 1.0}),
+        ("eval-base-gear-insert", None, {"eval.success": 0.45}),
+        ("ablate-main-comparison-gear-insert", "boom", {}),
+    ):
+        try:
+            with tr.run(name, "gear-insert", tags={T.STEP: name.split("-")[0]}) as r:
+                ids[name] = r.run_id
+                r.log_metrics(metrics)
+                if status:
+                    raise RuntimeError(status)
+        except RuntimeError:
+            pass
+    out = _list_at(columns, workspace)
+    title, *table = out.splitlines()  # the title names the store's path: as long as it is
+    assert "…" not in out and title.startswith("runs in sqlite:///")
+    assert max(len(line.rstrip()) for line in table) <= columns
+    for name, rid in ids.items():
+        (line,) = [ln for ln in out.splitlines() if rid[:8] in ln]  # one line per run
+        assert name in line and rid not in line  # the short id, the whole name
+    assert "val 0.0123" in out and "100% success" in out and "45% success" in out
+    assert "FAILED" in out and "FINISHED" in out
+
+
+def test_show_and_compare_take_short_id_prefixes(pipeline, workspace):
+    train, ev0, ev1 = pipeline["train"], pipeline["eval0"], pipeline["eval1"]
+    d = json.loads(_ok(["runs", "show", train[:8], "--json"]).stdout)
+    assert d["run_id"] == train
+    d = json.loads(_ok(["runs", "compare", ev0[:8], ev1[:6], "--json"]).stdout)
+    assert [r["run_id"] for r in d["runs"]] == [ev0, ev1]
+    # 17 runs share a first character at least twice (16 hex digits)
+    tr = MlflowTracker()
+    for i in range(12):
+        with tr.run(f"more-{i}", "gear-insert"):
+            pass
+    firsts = [
+        r["run_id"][0]
+        for r in json.loads(_ok(["runs", "list", "--limit", "50", "--json"]).stdout)["runs"]
+    ]
+    shared = next(c for c in firsts if firsts.count(c) > 1)
+    r = runner.invoke(app, ["runs", "show", shared])
+    text = " ".join(r.output.split())
+    assert r.exit_code == 2 and f"run id prefix '{shared}' is ambiguous" in text
+    assert "give more characters" in text
+    _err(["runs", "show", "fffffff0"], "no run 'fffffff0'")
+
+
+def test_list_reads_sqlite_as_mlflow_does_without_importing_it(pipeline, workspace):
+    from crdagger.tracking import query
+
+    uri = f"sqlite:///{workspace / 'data' / 'mlflow.db'}"
+    for experiment, limit in ((None, 20), ("gear-insert", 3)):
+        fast = query._list_sqlite(uri, workspace / "data" / "mlflow.db", experiment, limit)
+        assert fast == query._list_client(uri, experiment, limit)
+    code = (
+        "import sys; from crdagger.tracking.query import list_runs; "
+        "rows = list_runs(); assert len(rows) == 5, rows; "
+        "assert 'mlflow' not in sys.modules, 'runs list imported mlflow'"
+    )
+    env = {**os.environ, "CRDAGGER_HOME": str(workspace)}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_list_marks_a_run_whose_process_is_gone_killed(workspace):
+    tr = MlflowTracker()
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    with tr.run("train-orphan", "gear-insert", tags={T.PID: p.pid}) as r:
+        orphan = r.run_id
+        p.kill()
+        p.wait()
+        d = json.loads(_ok(["runs", "list", "--json"]).stdout)
+        assert {x["run_id"]: x["status"] for x in d["runs"]}[orphan] == "KILLED"

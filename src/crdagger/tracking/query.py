@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import socket
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
@@ -16,12 +18,14 @@ from typing import Any
 
 from crdagger.tracking import store as S
 from crdagger.tracking import tags as T
-from crdagger.tracking.base import RunNotFoundError, TrackingError
-from crdagger.tracking.mlflow_tracker import MlflowTracker
-from crdagger.tracking.pending import scan_records, summarize, summarize_unreadable
+from crdagger.tracking.base import RunNotFoundError, TrackingError, TrackingUnavailableError
+from crdagger.tracking.mlflow_tracker import MlflowTracker, end_orphaned_runs
+from crdagger.tracking.pending import pid_alive, scan_records, summarize, summarize_unreadable
 from crdagger.tracking.sync import sync_pending
 
 FIRST_STEP_HINT = "run `crdagger pipeline --quick` first"
+SHORT_ID = 8
+"""Characters of a run id shown in lists (as git shortens commits); any unique prefix resolves."""
 
 
 class NoRunsError(TrackingError, LookupError):
@@ -63,51 +67,170 @@ def _empty_message(uri: str, experiment: str | None = None) -> str:
 def list_runs(
     uri: str | None = None, experiment: str | None = None, limit: int = 20
 ) -> list[dict[str, Any]]:
-    """Newest runs first (all experiments unless ``experiment``); [] for an empty store."""
+    """Newest runs first (all experiments unless ``experiment``); [] for an empty store.
+
+    A sqlite store is read with the standard library's ``sqlite3``: importing mlflow and opening
+    its store costs 3-5 s on this machine, the queries themselves a few ms, and listing is what
+    people run most. Other stores (a server) go through MLflow's client. Both return the same rows
+    (tested). A RUNNING run whose process is gone is marked KILLED on the way (that one opens the
+    store with MLflow).
+    """
     uri = uri or S.default_tracking_uri()
     if not S.store_exists(uri):
         return []
-    tr = _tracker(uri)
-    client = tr.client(strict=True)
+    db = S.sqlite_path(uri)
+    rows = _list_sqlite(uri, db, experiment, limit) if db is not None else None
+    if rows is None:
+        rows = _list_client(uri, experiment, limit)
+    here = socket.gethostname()
+    orphans = [
+        r
+        for r in rows
+        if r["status"] == "RUNNING"
+        and r["tags"].get(T.HOST) == here
+        and not pid_alive(r["tags"].get(T.PID), here)
+    ]
+    if orphans:
+        ended = set(end_orphaned_runs(_tracker(uri).client(strict=True)))
+        for r in rows:
+            if r["run_id"] in ended:
+                r["status"] = "KILLED"
+    return rows
+
+
+def _no_experiment(uri: str, experiment: str, known: Any) -> NoRunsError:
+    names = ", ".join(sorted(known)) or "none"
+    return NoRunsError(f"no experiment {experiment!r} in {uri} (experiments: {names})")
+
+
+def _list_client(uri: str, experiment: str | None, limit: int) -> list[dict[str, Any]]:
+    client = _tracker(uri).client(strict=True)
     exps = {e.experiment_id: e.name for e in client.search_experiments()}
-    if experiment is not None:
-        ids = [i for i, n in exps.items() if n == experiment]
-        if not ids:
-            known = ", ".join(sorted(exps.values())) or "none"
-            raise NoRunsError(f"no experiment {experiment!r} in {uri} (experiments: {known})")
-    else:
-        ids = list(exps)
+    ids = [i for i, n in exps.items() if experiment is None or n == experiment]
+    if experiment is not None and not ids:
+        raise _no_experiment(uri, experiment, exps.values())
     if not ids:
         return []
     runs = client.search_runs(ids, max_results=limit, order_by=["attributes.start_time DESC"])
     return [_summary(r, exps) for r in runs]
 
 
+def _list_sqlite(
+    uri: str, db: Path, experiment: str | None, limit: int
+) -> list[dict[str, Any]] | None:
+    """The rows of :func:`_list_client`, read from MLflow's sqlite schema (active experiments
+    and runs, newest first, ties by id, metrics = ``latest_metrics``), or None if the file's
+    schema is not the one this knows (another MLflow version): then MLflow reads it."""
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True, timeout=5.0)
+    except sqlite3.Error as e:
+        raise TrackingUnavailableError(uri, S.describe(e)) from e
+    try:
+        exps = dict(
+            con.execute(
+                "SELECT experiment_id, name FROM experiments WHERE lifecycle_stage = 'active'"
+            )
+        )
+        ids = [i for i, n in exps.items() if experiment is None or n == experiment]
+        if experiment is not None and not ids:
+            raise _no_experiment(uri, experiment, exps.values())
+        if not ids:
+            return []
+        runs = con.execute(
+            "SELECT run_uuid, name, experiment_id, status, start_time, end_time FROM runs "
+            f"WHERE lifecycle_stage = 'active' AND experiment_id IN ({_marks(ids)}) "
+            "ORDER BY start_time DESC, run_uuid LIMIT ?",
+            (*ids, limit),
+        ).fetchall()
+        run_ids = [r[0] for r in runs]
+        per_run: dict[str, dict[str, dict]] = {
+            r: {"tags": {}, "params": {}, "metrics": {}} for r in run_ids
+        }
+        where = f"WHERE run_uuid IN ({_marks(run_ids)})"
+        for rid, k, v in con.execute(f"SELECT run_uuid, key, value FROM tags {where}", run_ids):
+            per_run[rid]["tags"][k] = v
+        for rid, k, v in con.execute(f"SELECT run_uuid, key, value FROM params {where}", run_ids):
+            per_run[rid]["params"][k] = v
+        q = f"SELECT run_uuid, key, value, is_nan FROM latest_metrics {where}"
+        for rid, k, v, nan in con.execute(q, run_ids):
+            per_run[rid]["metrics"][k] = float("nan") if nan else float(v)
+    except sqlite3.OperationalError as e:
+        if "no such" in str(e):  # table or column: a schema this does not know
+            return None
+        raise TrackingUnavailableError(uri, S.describe(e)) from e
+    except sqlite3.Error as e:
+        raise TrackingUnavailableError(uri, S.describe(e)) from e
+    finally:
+        con.close()
+    out = []
+    for rid, name, eid, status, start, end in runs:
+        d = per_run[rid]
+        out.append(
+            {
+                "run_id": rid,
+                "name": name,
+                "experiment": exps.get(eid, str(eid)),
+                "status": status,
+                "start_time": _iso(start),
+                "end_time": _iso(end),
+                "duration_s": round((end - start) / 1000, 3) if end and start else None,
+                "parent_run_id": d["tags"].get(T.MLFLOW_PARENT_RUN_ID),
+                "step": d["tags"].get(T.STEP),
+                "params": d["params"],
+                "metrics": d["metrics"],
+                "tags": {k: v for k, v in d["tags"].items() if not k.startswith("mlflow.")},
+            }
+        )
+    return out
+
+
+def _marks(values: list) -> str:
+    return ", ".join("?" * len(values))
+
+
 def resolve_run(tr: MlflowTracker, run: str) -> Any:
-    """A run by id, else by unique run name; clear errors otherwise."""
+    """A run by id, by unique run name, or by a unique prefix of its id (as ``runs list`` shows
+    them, 8 characters); clear errors for an ambiguous or unknown one."""
     from mlflow.exceptions import MlflowException
 
     client = tr.client(strict=True)
-    try:
-        return client.get_run(run)
-    except MlflowException as e:
-        if getattr(e, "error_code", None) not in (
-            "RESOURCE_DOES_NOT_EXIST",
-            "INVALID_PARAMETER_VALUE",
-        ):
-            raise
+    if _HEX.fullmatch(run) and len(run) == 32:
+        try:
+            return client.get_run(run)
+        except MlflowException as e:
+            if getattr(e, "error_code", None) not in (
+                "RESOURCE_DOES_NOT_EXIST",
+                "INVALID_PARAMETER_VALUE",
+            ):
+                raise
     name = run.replace("'", "\\'")
     matches = tr.find_runs(None, f"attributes.run_name = '{name}'", max_results=10)
     if len(matches) == 1:
         return matches[0]
     if len(matches) > 1:
-        ids = ", ".join(m.info.run_id for m in matches)
-        raise RunNotFoundError(f"run name {run!r} is ambiguous ({ids}): pass a run id")
+        raise RunNotFoundError(f"run name {run!r} is ambiguous ({_listed(matches)}): pass an id")
+    if _HEX.fullmatch(run) and len(run) < 32:
+        matches = tr.find_runs(None, f"attributes.run_id LIKE '{run.lower()}%'", max_results=10)
+        if len(matches) == 1:
+            return matches[0]
+        if len(matches) > 1:
+            raise RunNotFoundError(
+                f"run id prefix {run!r} is ambiguous ({_listed(matches)}): give more characters"
+            )
     if not tr.find_runs(None, "", max_results=1):
         raise NoRunsError(_empty_message(tr.uri))
     raise RunNotFoundError(
         f"no run {run!r} in {tr.uri}: `crdagger runs list` shows run ids and names"
     )
+
+
+_HEX = re.compile(r"[0-9a-fA-F]+")
+
+
+def _listed(runs: list[Any]) -> str:
+    return ", ".join(f"{r.info.run_id[:SHORT_ID]} {r.info.run_name}" for r in runs)
 
 
 def _open(uri: str | None) -> MlflowTracker:
