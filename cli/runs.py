@@ -105,14 +105,14 @@ def _warn_pending(rows: list[dict[str, Any]]) -> None:
 
 @app.command("show")
 def show_cmd(
-    run: Annotated[str, typer.Argument(help="Run id (or unique run name).")],
+    run: Annotated[str, typer.Argument(help="Run id, a unique prefix of one, or a run name.")],
     json: Json = False,
 ) -> None:
     """Params, metrics, tags, artifacts and lineage (parent, children, datasets, model)."""
     from rich.table import Table
 
     from crdagger.tracking import TrackingError
-    from crdagger.tracking.query import show_run
+    from crdagger.tracking.query import SHORT_ID, show_run
 
     try:
         d = show_run(run)
@@ -121,53 +121,60 @@ def show_cmd(
     if json:
         print_json(d)
         return
-    console.print(
-        f"[bold]{d['name']}[/]  {d['run_id']}  experiment [cyan]{d['experiment']}[/]  "
-        f"{d['status']}  started {d['start_time']}  ({_fmt(d['duration_s'])} s)"
-    )
+    started = (d["start_time"] or "-").replace("T", " ").replace("+00:00", " UTC")
+    console.print(Text(d["name"] or "-", style="bold"), soft_wrap=True)
+    _line(f"  id {d['run_id']}  experiment {d['experiment']}  step {d['step'] or '-'}")
+    _line(f"  {d['status']}  started {started}  ({_fmt(d['duration_s'])} s)")
     if d["tags"].get("crdagger.error"):
-        console.print(f"[red]error:[/] {d['tags']['crdagger.error']}")
-    for title, items in (("params", d["params"]), ("metrics", d["metrics"])):
-        table = Table(title=title)
-        table.add_column("key")
-        table.add_column("value", justify="right" if title == "metrics" else "left")
-        for k in sorted(items):
-            table.add_row(k, _fmt(items[k]))
-        console.print(table if items else f"{title}: none")
+        console.print(Text.assemble(("error:", "red"), " ", d["tags"]["crdagger.error"]))
     tags = {k: v for k, v in d["tags"].items() if k.startswith("crdagger.")}
-    if tags:
-        console.print("tags: " + "  ".join(f"{k}={v}" for k, v in sorted(tags.items())))
+    for title, items in (("params", d["params"]), ("metrics", d["metrics"]), ("tags", tags)):
+        table = Table(title=title)
+        table.add_column("key", overflow="fold")  # long keys and digests fold, never cut
+        table.add_column(
+            "value", justify="right" if title == "metrics" else "left", overflow="fold"
+        )
+        for k in sorted(items):
+            table.add_row(k, Text(_fmt(items[k])))
+        console.print(table if items else f"{title}: none")
     arts = d["artifacts"]
-    console.print(
+    _line(
         f"artifacts ({d['artifact_uri']}): "
         + (", ".join(a["path"] for a in arts) if arts else d.get("artifacts_error", "none"))
     )
     lin = d["lineage"]
     if lin["parent"]:
-        console.print(f"parent: {lin['parent']['name']} ({lin['parent']['run_id']})")
+        _line(f"parent: {lin['parent']['name']} ({lin['parent']['run_id'][:SHORT_ID]})")
     if lin["children"]:
-        console.print(
-            "children: " + ", ".join(f"{c['name']} [{c['status']}]" for c in lin["children"])
+        kids = ", ".join(
+            f"{c['name']} {c['run_id'][:SHORT_ID]} {c['status']}" for c in lin["children"]
         )
+        _line(f"children: {kids}")
     for ds in lin["datasets"]:
         by = ds["produced_by"]
-        console.print(
+        _line(
             f"dataset ({ds['context']}): {ds['name']} {ds['source']} digest {ds['digest']}"
-            + (f" <- run {by['name']} ({by['run_id']})" if by else "")
+            + (f" <- run {by['name']} ({by['run_id'][:SHORT_ID]})" if by else "")
         )
     m = lin["model"]
     if m["input"]:
-        console.print(
-            f"model in: {m['input']}" + (f" <- run {m['input_run']}" if m["input_run"] else "")
-        )
+        by = f" <- run {m['input_run'][:SHORT_ID]}" if m["input_run"] else ""
+        _line(f"model in: {m['input']}{by}")
     if m["output"]:
         used = ", ".join(u["name"] for u in lin["model_used_by"])
-        console.print(f"model out: {m['output']}" + (f" -> used by {used}" if used else ""))
+        _line(f"model out: {m['output']}" + (f" -> used by {used}" if used else ""))
+
+
+def _line(text: str) -> None:
+    """Plain text (a path with brackets prints as typed), not wrapped (paths stay copyable)."""
+    console.print(Text(text), soft_wrap=True)
 
 
 @app.command("compare")
 def compare_cmd(
-    runs: Annotated[list[str], typer.Argument(help="Run ids (or unique names), two or more.")],
+    runs: Annotated[
+        list[str], typer.Argument(help="Run ids (or unique id prefixes or names), two or more.")
+    ],
     metric: Annotated[
         list[str] | None, typer.Option(help="Only these metrics (repeatable; default: all).")
     ] = None,

@@ -184,11 +184,11 @@ def test_ui_dry_run(workspace, monkeypatch):
     _err(["ui", "--dry-run"], "is a tracking server", "open it in a browser")
 
 
-def _list_at(columns: int, home: Path) -> str:
-    """``crdagger runs list`` as a terminal of ``columns`` would show it (a real process)."""
+def _list_at(columns: int, home: Path, *args: str) -> str:
+    """``crdagger runs list`` (or ``runs ARGS``) as a terminal of ``columns`` shows it."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     r = subprocess.run(
-        [sys.executable, "-m", "crdagger.cli.main", "runs", "list"],
+        [sys.executable, "-m", "crdagger.cli.main", "runs", *(args or ["list"])],
         env={**env, "COLUMNS": str(columns), "CRDAGGER_HOME": str(home)},
         capture_output=True,
         text=True,
@@ -225,6 +225,8 @@ def test_list_fits_the_terminal_with_short_ids(workspace, columns):
         assert name in line and rid not in line  # the short id, the whole name
     assert "val 0.0123" in out and "100% success" in out and "45% success" in out
     assert "FAILED" in out and "FINISHED" in out
+    shown = _list_at(columns, workspace, "show", ids["collect-expert-book-flip"][:8])
+    assert "…" not in shown and "collect.success" in shown
 
 
 def test_show_and_compare_take_short_id_prefixes(pipeline, workspace):

@@ -303,7 +303,10 @@ def lineage(tr: MlflowTracker, r: Any) -> dict[str, Any]:
                 "digest": itags.get(T.DATASET_FULL_DIGEST, di.dataset.digest),
                 "source": src,
                 "context": itags.get(T.DATASET_CONTEXT),
-                "produced_by": _producer(tr, T.OUTPUT_DATASET, src),
+                # a store this run wrote (context output) was produced by this run
+                "produced_by": None
+                if itags.get(T.DATASET_CONTEXT) == "output"
+                else _producer(tr, T.OUTPUT_DATASET, src),
             }
         )
     model_in = tags.get(T.INPUT_MODEL)
