@@ -7,11 +7,13 @@ Importing this package is cheap (mlflow is imported when the first run opens). P
 * :func:`tracker_for` — the tracker a worker process should use for a parent's :class:`RunRef`.
 * :class:`Tracker` / :class:`RunHandle` — the interface (:mod:`crdagger.tracking.base`).
 * :class:`MlflowTracker`, :class:`NullTracker` — the implementations.
+* :mod:`crdagger.tracking.step` — the one way a step opens its run and what it logs (the metric
+  vocabulary ``<phase>.<quantity>``: ``collect.success``, ``eval.<stage>``, ``train.val_loss``).
 * :mod:`crdagger.tracking.tags` — the tag names (lineage, study structure, errors).
 * :func:`default_tracking_uri` — ``MLFLOW_TRACKING_URI`` or ``sqlite:///<data>/mlflow.db``.
 
-When the store is unavailable the run is kept in ``data/pending-runs/`` (see
-:mod:`crdagger.tracking.mlflow_tracker`) and ``crdagger runs sync`` logs it later.
+When the store is unavailable, or cannot be set up, the run is kept in ``data/pending-runs/``
+(see :mod:`crdagger.tracking.mlflow_tracker`) and ``crdagger runs sync`` logs it later.
 """
 
 from __future__ import annotations

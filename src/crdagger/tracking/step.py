@@ -104,23 +104,12 @@ def open_step(
 
 
 def open_parent(
-    tracker: Tracker,
-    step: str,
-    task: str,
-    *,
-    name: str | None = None,
-    params: Mapping[str, Any] | Any | None = None,
-    tags: Mapping[str, Any] | None = None,
+    tracker: Tracker, step: str, task: str, **kw: Any
 ) -> AbstractContextManager[RunHandle]:
-    """Open a study's or pipeline's parent run in the driver (see ``Tracker.parent``)."""
-    if step not in STEPS:
-        raise ValueError(f"unknown step {step!r}; valid: {', '.join(STEPS)}")
-    return tracker.parent(
-        name or f"{step}-{task}",
-        task,
-        params=params,
-        tags={T.STEP: step, T.TASK: task, **(tags or {})},
-    )
+    """Open a study's or pipeline's parent run in the driver, before any worker starts (as
+    ``Tracker.parent``: tagged ``crdagger.role`` = parent); ``kw`` as :func:`open_step`'s."""
+    kw["tags"] = {T.ROLE: "parent", **(kw.get("tags") or {})}
+    return open_step(tracker, step, task, **kw)
 
 
 # ------------------------------------------------------------------------------ metric names
