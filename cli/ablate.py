@@ -41,6 +41,13 @@ def ablate(
         typer.Option(help="local (process pool, inline with one worker) | ray [default: local]."),
     ] = None,
     workers: Annotated[int | None, typer.Option(help="Concurrent child runs [default: 1].")] = None,
+    ray_address: Annotated[
+        str | None,
+        typer.Option(
+            "--ray-address",
+            help="Run the child runs on this running Ray cluster (its head's host:port; implies --executor ray) [default: RAY_ADDRESS, else a local Ray started here].",
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -66,13 +73,16 @@ def ablate(
     from crdagger.studies.specs import AblationConfig, SpecError, load_spec
     from crdagger.tracking import TrackingError, get_tracker
 
+    if ray_address is not None and executor not in (None, "ray"):
+        fail(f"--ray-address needs --executor ray (got --executor {executor})")
     over = {
         "task": task,
         "seeds": seeds,
         "episodes": episodes,
         "eval_episodes": eval_episodes,
-        "executor": executor,
+        "executor": "ray" if ray_address is not None else executor,
         "workers": workers,
+        "ray_address": ray_address,
     }
     try:
         if spec is not None:

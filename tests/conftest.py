@@ -1,6 +1,15 @@
 """Suite-wide isolation: nothing a test runs writes into the checkout's data/ or reports/."""
 
+import os
+
 import pytest
+
+# Ray (the `ray` extra) binds the machine's outward address on Linux; its "no cluster" mode keeps
+# every Ray process of the tests on 127.0.0.1. Token auth, a local ray.init's default, set for
+# every Ray of the tests alike (a `ray start` head and its drivers). Both are read when ray is
+# imported, so they are set before any test.
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+os.environ.setdefault("RAY_AUTH_MODE", "token")
 
 
 @pytest.fixture(autouse=True)

@@ -9,10 +9,11 @@ import it by name); its exceptions come back as values, never kill the driver.
   process start-up cost, and what the tests use).
 * :class:`ProcessExecutor` — ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
   method (no forked MLflow/sqlite or torch state); each worker sets torch to one thread.
-* :class:`RayExecutor` — ``ray.init(num_cpus=workers)`` (or ``address=`` a running cluster via
-  ``RAY_ADDRESS``); one CPU per job. Workers get the driver's ``CRDAGGER_HOME``,
-  ``MLFLOW_TRACKING_URI`` and the tracking switches, so every child logs to the same store
-  (on a cluster that must be a tracking *server* every node reaches, not a local sqlite file).
+* :class:`RayExecutor` — ``ray.init(num_cpus=workers)`` here, or ``ray.init(address=...)`` to
+  join a running cluster (``--ray-address``, else ``RAY_ADDRESS``); one CPU per job. Workers
+  get the driver's ``CRDAGGER_HOME``, ``MLFLOW_TRACKING_URI`` and the tracking switches, so
+  every child logs to the same store (on a cluster that must be a tracking *server* every node
+  reaches, not a local sqlite file).
 """
 
 from __future__ import annotations
@@ -109,9 +110,10 @@ def _ray_call(fn: Callable, arg: Any) -> Any:
 
 
 class RayExecutor:
-    """Ray tasks, one CPU each, on a local Ray started here (or ``RAY_ADDRESS``'s cluster)."""
+    """Ray tasks, one CPU each, on a local Ray started here or on the running cluster at
+    ``address`` (None: ``RAY_ADDRESS``'s, if set). A cluster joined is left running at close."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, address: str | None = None) -> None:
         try:
             import ray
         except ImportError:
@@ -124,8 +126,12 @@ class RayExecutor:
         self._started = not ray.is_initialized()
         if self._started:
             kw: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False}
-            if not os.environ.get("RAY_ADDRESS"):
-                kw["num_cpus"] = workers
+            if address is not None:
+                kw["address"] = address
+            elif not os.environ.get("RAY_ADDRESS"):
+                # "local": without it ray.init joins whatever `ray start` recorded last (even a
+                # head that has died), and a cluster's size is its own, not num_cpus
+                kw.update(address="local", num_cpus=workers)
             ray.init(**kw, log_to_driver=False)
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
         self._refs: dict[Any, int] = {}
@@ -156,10 +162,13 @@ class RayExecutor:
             self._ray.shutdown()
 
 
-def make_executor(kind: str, workers: int):
-    """``local`` (inline for one worker, else a spawned pool) or ``ray``."""
+def make_executor(kind: str, workers: int, ray_address: str | None = None):
+    """``local`` (inline for one worker, else a spawned pool) or ``ray`` (on ``ray_address``'s
+    cluster if given)."""
     if kind == "ray":
-        return RayExecutor(workers)
+        return RayExecutor(workers, ray_address)
     if kind != "local":
         raise ValueError(f"executor must be local or ray, got {kind!r}")
+    if ray_address is not None:
+        raise ValueError("a Ray address needs the ray executor")
     return InlineExecutor() if workers == 1 else ProcessExecutor(workers)

@@ -12,6 +12,7 @@ TOML (``tomllib``), with the fields grouped into sections::
     seed = 0
     workers = 1
     executor = "local"              # local | ray
+    ray_address = "head-node:6379"  # executor = "ray" only: join a running cluster
     variants = ["uniform", "post-onset"]   # a subset of the study's variants (default: all)
     cumulative = true               # batch-size / multi-batch: train each round on all rounds
 
@@ -111,6 +112,9 @@ class AblationConfig:
     variants: a subset of the study's variants (None: all).
     workers: concurrent child runs.
     executor: ``local`` (a process pool; inline when ``workers == 1``) or ``ray``.
+    ray_address: with ``executor = "ray"``, the running cluster to join (``host:port`` of its
+        head, as ``ray.init(address=...)`` takes it; None: ``RAY_ADDRESS``, else a local Ray
+        of ``workers`` CPUs started here).
     cumulative: DAgger studies: train each round's residual on every round's corrections (True)
         or on the newest batch only (False).
     base, demos, corrections: inputs (None: the workspace's latest; ``corrections =
@@ -142,6 +146,7 @@ class AblationConfig:
     variants: list[str] | None = None
     workers: int = 1
     executor: str = "local"
+    ray_address: str | None = None
     cumulative: bool = True
     base: str | None = None
     demos: str | None = None
@@ -169,6 +174,8 @@ class AblationConfig:
             raise SpecError(
                 f"executor must be one of {', '.join(EXECUTORS)}, got {self.executor!r}"
             )
+        if self.ray_address is not None and self.executor != "ray":
+            raise SpecError(f'ray_address needs executor = "ray", got executor {self.executor!r}')
         for k in (
             "seeds",
             "workers",
@@ -209,7 +216,7 @@ class AblationConfig:
     def identity(self) -> dict[str, Any]:
         """What must match for ``--resume`` to continue a study (not how it is executed)."""
         d = asdict(self)
-        for k in ("workers", "executor", "description", "spec_file"):
+        for k in ("workers", "executor", "ray_address", "description", "spec_file"):
             d.pop(k)
         return d
 
@@ -223,6 +230,7 @@ _TOP = {
     "seed": (int,),
     "workers": (int,),
     "executor": (str,),
+    "ray_address": (str,),
     "variants": (list,),
     "cumulative": (bool,),
 }

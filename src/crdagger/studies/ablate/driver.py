@@ -123,7 +123,7 @@ def run_ablation(
     except KeyError as e:
         raise SpecError(str(e.args[0])) from None
     cfg = replace(cfg, task=task)
-    executor = make_executor(cfg.executor, cfg.workers)  # fails early (e.g. Ray missing)
+    executor = make_executor(cfg.executor, cfg.workers, cfg.ray_address)  # fails early (no Ray)
     try:
         return _run(cfg, tracker, executor, resume, note, t0)
     finally:
