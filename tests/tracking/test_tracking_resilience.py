@@ -185,7 +185,7 @@ def test_sync_is_idempotent_and_keeps_parents_first(workspace, tracker, client, 
     assert len(client.get_metric_history(rows[1]["run_id"], "loss")) == 250
 
 
-def test_crashed_process_record_is_logged_failed(tracker, client, tmp_path):
+def test_crashed_process_record_is_logged_killed(tracker, client, tmp_path):
     rec = PendingRecord.create(
         tracker.pending_dir,
         tracking_uri=UNREACHABLE,
@@ -199,7 +199,8 @@ def test_crashed_process_record_is_logged_failed(tracker, client, tmp_path):
     rec.save()
     (row,) = sync_pending(tracker)
     r = client.get_run(row["run_id"])
-    assert r.info.status == "FAILED" and "ended before the run did" in r.data.tags[T.ERROR]
+    # as a live run whose process is gone: KILLED (see end_orphaned_runs)
+    assert r.info.status == "KILLED" and "ended without closing the run" in r.data.tags[T.ERROR]
     # a record its (live) process is still writing is left alone
     live = PendingRecord.create(
         tracker.pending_dir,

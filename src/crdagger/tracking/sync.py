@@ -165,8 +165,11 @@ def _replay(tracker: MlflowTracker, client: Any, rec: PendingRecord, done: dict)
     status = d["status"]
     note = ""
     if status == "RUNNING":  # its process ended without closing the run (crash, kill -9)
-        status = "FAILED"
-        note = "the process ended before the run did; logged as FAILED"
+        status = "KILLED"  # as end_orphaned_runs marks a live run whose process is gone
+        note = (
+            f"the process (pid {d.get('pid')} on {d.get('host')}) ended without closing the run "
+            "(killed?); logged as KILLED"
+        )
         client.set_tag(run_id, T.ERROR, note)
     if missing:
         note = (note + "; " if note else "") + f"artifacts missing on disk: {', '.join(missing)}"
