@@ -55,6 +55,47 @@ def children(db: Path, parent_id: str):
     return {name: (status, metrics[rid]) for rid, name, status in rows}, len(rows)
 
 
+def tracked_steps(db: Path, parent_id: str):
+    """Each child's ``crdagger.step``; the experiments of the parent and its children; and the
+    runs that log the labels job's store as a dataset, with the context they log it in."""
+    con = sqlite3.connect(db)
+    try:
+        kids = con.execute(
+            "select r.run_uuid, r.name from runs r join tags t on t.run_uuid = r.run_uuid "
+            "where t.key = 'mlflow.parentRunId' and t.value = ?",
+            (parent_id,),
+        ).fetchall()
+        ids = [parent_id, *(rid for rid, _ in kids)]
+        steps = {
+            name: con.execute(
+                "select value from tags where run_uuid = ? and key = 'crdagger.step'", (rid,)
+            ).fetchone()[0]
+            for rid, name in kids
+        }
+        experiments = {
+            n
+            for (n,) in con.execute(
+                "select e.name from runs r join experiments e on e.experiment_id = r.experiment_id"
+                f" where r.run_uuid in ({','.join('?' * len(ids))})",
+                ids,
+            )
+        }
+        by_id = dict(kids)
+        labels_in = {
+            by_id[rid]: ctx
+            for rid, ctx in con.execute(
+                "select i.destination_id, t.value from inputs i"
+                " join datasets d on d.dataset_uuid = i.source_id"
+                " join input_tags t on t.input_uuid = i.input_uuid"
+                " where d.name = 'labels-zero-label.zarr' and t.name = 'mlflow.data.context'"
+            )
+            if rid in by_id and by_id[rid] in ("labels-zero-label", "post-onset-s0")
+        }
+    finally:
+        con.close()
+    return steps, experiments, labels_in
+
+
 def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     res = run_ablation(tiny("sampling", workers=2), get_tracker())
     assert not res.failed
@@ -67,6 +108,18 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
         if name != "labels-zero-label":
             assert {"eval.success", "eval.fully_seated", "eval.aligned_over_axis"} <= keys, name
     assert {"train.best_val_loss", "train.n_train_samples"} <= runs["post-onset-s0"][1]
+    # one vocabulary with the commands (tracking.step): the kind of step, the task's experiment,
+    # and the labels job's store is the dataset the residual trained on (lineage in the UI)
+    steps, experiments, labels_in = tracked_steps(home / "data" / "mlflow.db", res.parent_run_id)
+    assert steps == {
+        "labels-zero-label": "decompose",
+        "base-s0": "eval",
+        "uniform-s0": "train",
+        "around-onset-s0": "train",
+        "post-onset-s0": "train",
+    }
+    assert experiments == {"gear-insert"}  # the parent's and every child's
+    assert labels_in == {"labels-zero-label": "output", "post-onset-s0": "training"}
     assert list(res.summary["arm"]) == ["base", "uniform", "around-onset", "post-onset"]
     assert (res.summary["n"] == 1).all() and set(res.summary["matched_base"].dropna()) == {"base"}
     for f in ("stagewise.png", "summary.csv", "per-seed.csv", "stagewise.csv"):

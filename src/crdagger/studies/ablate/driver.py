@@ -131,7 +131,7 @@ def run_ablation(
 
 
 def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
-    from crdagger import tracking
+    from crdagger.tracking import step, tags
 
     task = cfg.task
     state = latest_state(cfg.study, task) if resume else None
@@ -167,7 +167,6 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
         f"{len(jobs)} child runs ({sum(j.is_arm for j in jobs)} evaluated arms) in {state.directory}",
     )
 
-    T = tracking.tags
     if state.parent_run_id is not None:
         parent_ctx = tracker.resume(state.parent_run_id)
     else:
@@ -178,11 +177,13 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
             "corrections": ctx.corrections,
             "jobs": [j.name for j in jobs],
         }
-        parent_ctx = tracker.parent(
-            f"ablate-{cfg.study}-{task}",
-            f"ablate-{cfg.study}",
+        parent_ctx = step.open_parent(
+            tracker,
+            "ablate",
+            task,
+            name=f"ablate-{cfg.study}-{task}",
             params=params,
-            tags={T.STEP: "ablate", T.STUDY: cfg.study, T.TASK: task},
+            tags={tags.STUDY: cfg.study},
         )
     with parent_ctx as parent:
         # a --no-track resume keeps the recorded parent (a null run has no id)
@@ -269,6 +270,7 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     """Per-seed and summary tables, the stage-wise plot; saved and logged to the parent run."""
     from crdagger.reports.ablation_summary import per_seed_table, summary_table
     from crdagger.reports.stagewise import stagewise_success
+    from crdagger.tracking import step
 
     arms = [j for j in jobs if j.is_arm and j.name in outputs]
     # base arms first, then the variants in the study's order
@@ -312,13 +314,9 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     for f in files.values():
         parent.log_artifact(f, subdir="report")
     metrics = {}
-    for r in summary.to_dict("records"):
-        key = _METRIC_KEY.sub("_", r["arm"])
-        metrics |= {
-            f"{key}.success": r["rate"],
-            f"{key}.ci_low": r["ci_low"],
-            f"{key}.ci_high": r["ci_high"],
-        }
+    for r in summary.to_dict("records"):  # eval.<arm>.success, pooled over the seeds
+        values = {"success": r["rate"], "ci_low": r["ci_low"], "ci_high": r["ci_high"]}
+        metrics |= step.metric_names("eval", values, arm=_METRIC_KEY.sub("_", r["arm"]))
     parent.log_metrics(metrics)
     parent.log_output("report", out_dir)
     return summary, per_seed, out_dir, files

@@ -26,6 +26,8 @@ from typing import Any
 
 from crdagger.studies.ablate.plans import RESIDUAL_METHODS, Job, StudyContext
 from crdagger.studies.specs import AblationConfig
+from crdagger.tracking import step
+from crdagger.tracking import tags as T
 
 __all__ = ["JOB_KINDS", "run_job"]
 
@@ -77,7 +79,6 @@ def _fresh(path: Path) -> Path:
 
 
 def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
-    from crdagger.data.store import EpisodeStore
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.sim.tasks import get_task
 
@@ -91,19 +92,11 @@ def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
         seed=p["collect_seed"],
         runtime=_runtime(cfg, p["law"]),
     )
-    run.use_model(ctx.base)
+    step.log_policy(run, ctx.base)
     summary, ids = collect_to_store(task, ccfg, store)
     success = summary.rates()[task.stages[-1]][0] / max(1, len(ids))
-    run.log_metrics(
-        {
-            "collect.success": success,
-            "collect.corrections": float(sum(summary.corrections)),
-            "collect.episodes": float(len(ids)),
-            "collect.rollouts_observed": float(summary.rollouts_observed),
-            "collect.wall_s": summary.wall_s,
-        }
-    )
-    run.log_output("dataset", store, digest=EpisodeStore.open(store).digest())
+    step.log_collect(run, summary)
+    step.wrote_store(run, store)
     return {
         "store": str(store),
         "episodes": len(ids),
@@ -117,7 +110,7 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
     from crdagger.data.store import EpisodeStore
 
     src = EpisodeStore.open(p["source"])
-    run.log_dataset(src.path, src.digest(), src.path.name, context="training")
+    step.read_stores(run, [src.path])
     # As ensure_labels: data collected with a residual running is labelled against the base.
     with_residual = any("residual" in src.streams(i) for i in src.episode_ids[:5])
     reference = "base_commands" if with_residual else "pose_ref"
@@ -125,7 +118,7 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
     if la == "auto":
         est = estimate_store_lookahead_s(src.path)
         la = 1000.0 * est["lookahead_s"]
-        run.log_metrics({"labels.lookahead_fit_error_mm": est["error_mm"]})
+        step.log_metrics(run, "labels", {"lookahead_fit_error_mm": est["error_mm"]})
     out = _fresh(Path(ctx.directory) / "stores" / f"{job.name}.zarr")
     rep = decompose_store(
         src.path,
@@ -144,17 +137,19 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
             f"--task {ctx.task} --episodes 50 --whole-episode 15` (or run the ablation with "
             "--episodes N to collect a fresh batch)"
         )
-    run.log_metrics(
+    step.log_metrics(
+        run,
+        "labels",
         {
-            "labels.lookahead_ms": float(la),
-            "labels.train_frames": float(rep.train_frames),
-            "labels.correction_frames": float(rep.correction_frames),
-            "labels.tracking_warnings": float(len(rep.warnings)),
-            "labels.whole_episode_episodes": float(rep.whole_episode_episodes),
-        }
+            "lookahead_ms": float(la),
+            "train_frames": rep.train_frames,
+            "correction_frames": rep.correction_frames,
+            "tracking_warnings": len(rep.warnings),
+            "whole_episode_episodes": rep.whole_episode_episodes,
+        },
     )
     run.log_dict(rep.to_json(), "decompose.json")
-    run.log_output("dataset", out)
+    step.wrote_store(run, out)
     return {
         "store": str(out),
         "lookahead_ms": float(la),
@@ -173,15 +168,10 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
     ecfg = EvalConfig(
         episodes=cfg.eval_episodes, seed=job.seed, workers=1, runtime=_runtime(cfg, p.get("law"))
     )
-    run.use_model(spec.residual or spec.base)
+    step.log_policy(run, spec.base, spec.residual)
     res = evaluate_arms(task, [spec], ecfg, store)[0]
-    tab = res.table()
-    run.log_table(tab, "stagewise.csv")
-    run.log_metrics(
-        {f"eval.{r['stage']}": r["rate"] for r in tab.to_dict("records")}
-        | {"eval.success": res.success_rate(), "eval.wall_s": res.wall_s}
-    )
-    run.log_output("dataset", store)
+    [tab] = step.log_eval(run, [res])
+    step.wrote_store(run, store)
     return {
         "arm": p["arm"],
         "seed": job.seed,
@@ -194,15 +184,12 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
 
 
 def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
-    from crdagger.data.store import EpisodeStore
     from crdagger.runtime.policies import PolicySpec
     from crdagger.training.methods import TrainRequest, train
 
     method = p["method"]
     out = _fresh(Path(ctx.directory) / "models" / job.name)
-    for d in p["data"]:
-        s = EpisodeStore.open(d)
-        run.log_dataset(s.path, s.digest(), s.path.name, context="training")
+    step.read_stores(run, p["data"])
     residual = method in RESIDUAL_METHODS
     req = TrainRequest(
         method=method,
@@ -215,20 +202,8 @@ def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
         kl_weight=cfg.kl_weight,
         options=p.get("options") or {},
     )
-    if method != "retrain":
-        run.use_model(ctx.base)
-    t0 = time.perf_counter()
-    res = train(req)
-    run.log_metrics(
-        {
-            "train.best_val_loss": res.fit.best_val_loss
-            if res.fit.best_val_loss is not None
-            else float("nan"),
-            "train.n_train_samples": float(res.n_train_samples),
-            "train.wall_s": time.perf_counter() - t0,
-        }
-    )
-    run.log_output("model", out)
+    step.log_policy(run, req.base)  # retrain: none, it starts from scratch
+    step.log_train(run, train(req, [step.FitMetrics(run)]))
     spec = PolicySpec(ctx.base, str(out)) if residual else PolicySpec(str(out))
     return {**_evaluate(job, p, cfg, ctx, run, spec), "model": str(out)}
 
@@ -240,7 +215,6 @@ def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
 
 
 def _dagger(job, p, cfg, ctx, run, tracker) -> list:
-    from crdagger import tracking
     from crdagger.studies.dagger import DaggerConfig, run_dagger
 
     dcfg = DaggerConfig(
@@ -256,26 +230,18 @@ def _dagger(job, p, cfg, ctx, run, tracker) -> list:
         seed=p["collect_seed"],
     )
 
-    def run_step(name, params, fn):  # each round's step is a grandchild run of the study
-        tags = {
-            tracking.tags.STEP: name,
-            tracking.tags.TASK: ctx.task,
-            tracking.tags.STUDY: cfg.study,
-            tracking.tags.SEED: job.seed,
-        }
-        with tracker.run(
-            f"{job.name}/{name}", run.ref.experiment, params=params, tags=tags, parent=run
-        ) as r:
-            return fn(r)
-
-    results = run_dagger(dcfg, Path(ctx.base), run_step=run_step)
-    for r in results:
-        run.log_metrics(
-            {
-                "dagger.collect_success": r.collect_success,
-                "dagger.corrections": float(r.corrections),
-            },
-            step=r.round,
+    # each round's collect and train step is a grandchild run of the study, named after the job
+    results = run_dagger(
+        dcfg,
+        Path(ctx.base),
+        tracker,
+        run,
+        name_prefix=f"{job.name}/",
+        tags=_study_tags(job, cfg),
+    )
+    for r in results:  # the rounds on the job's own run, one point per round
+        step.log_metrics(
+            run, "collect", {"success": r.collect_success, "corrections": r.corrections}, r.round
         )
     return results
 
@@ -312,6 +278,24 @@ JOB_KINDS: dict[str, Callable] = {
 }
 
 
+JOB_STEPS = {
+    "collect": "collect",
+    "labels": "decompose",
+    "dagger": "dagger",
+    "train-eval": "train",
+    "eval": "eval",
+    "dagger-eval": "dagger",
+}
+"""The kind of tracked step (``crdagger.step``) each job kind is; the job kind is a param."""
+
+
+def _study_tags(job: Job, cfg: AblationConfig) -> dict[str, Any]:
+    tags: dict[str, Any] = {T.STUDY: cfg.study, T.SEED: job.seed}
+    if job.variant:
+        tags[T.VARIANT] = job.variant
+    return tags
+
+
 _TRACKERS: dict[tuple, Any] = {}
 
 
@@ -334,8 +318,6 @@ def run_job(payload: dict[str, Any]) -> dict[str, Any]:
     """
     import torch
 
-    from crdagger import tracking
-
     torch.set_num_threads(1)
     job: Job = payload["job"]
     cfg: AblationConfig = payload["cfg"]
@@ -343,16 +325,14 @@ def run_job(payload: dict[str, Any]) -> dict[str, Any]:
     ref = payload["ref"]
     params = _resolve(job.params, payload["inputs"])
     tracker = _worker_tracker(ref)
-    T = tracking.tags
-    tags = {T.STEP: f"ablate-{job.kind}", T.TASK: ctx.task, T.STUDY: cfg.study, T.SEED: job.seed}
-    if job.variant:
-        tags[T.VARIANT] = job.variant
     t0 = time.perf_counter()
-    with tracker.run(
-        job.name,
-        ref.experiment,
+    with step.open_step(
+        tracker,
+        JOB_STEPS[job.kind],
+        ctx.task,
+        name=job.name,
         params={"kind": job.kind, "variant": job.variant, "seed": job.seed, **params},
-        tags=tags,
+        tags=_study_tags(job, cfg),
         parent=ref,
     ) as run:
         out = JOB_KINDS[job.kind](job, params, cfg, ctx, run, tracker)
