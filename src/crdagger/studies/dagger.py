@@ -81,15 +81,11 @@ def run_dagger(
     tags: Mapping[str, Any] | None = None,
     on_episode: Callable | None = None,
     on_step: Callable[[str], None] | None = None,
-    run_step: Callable | None = None,
 ) -> list[RoundResult]:
     """Run the rounds; each round's collection and training is a tracked step (a child of
     ``parent`` in ``tracker``, named ``<name_prefix>dagger-round<r>-collect|train``, with
     ``tags`` and ``crdagger.round``; no tracker: nothing is logged). ``on_step(name)`` is called
     as each step starts.
-
-    ``run_step(name, params, fn)`` is the older hook (the ablation jobs' until they pass
-    ``tracker``/``parent``): it opens the run itself and calls ``fn(run)``.
     """
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.sim.tasks import get_task
@@ -102,8 +98,6 @@ def run_dagger(
         name = f"dagger-round{r}-{kind}"
         if on_step is not None:
             on_step(name)
-        if run_step is not None:
-            return run_step(name, params, fn)
         with open_step(
             tracker,
             kind,
