@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from crdagger.cli.common import console, fail, print_json
+from crdagger.cli.common import console, fail, print_json, styled
 
 
 def ablate(
@@ -101,7 +101,7 @@ def ablate(
     def note(what, job, msg):
         if not json:
             style = {"failed": "red", "skipped": "yellow", "done": "green"}.get(what, "dim")
-            console.print(f"[{style}]{what:8s}[/] {job:28s} {msg}")
+            console.print(styled(f"{what:8s}", style, f" {job:28s} {msg}"))
 
     try:
         res = run_ablation(cfg, get_tracker(no_track=no_track), resume=resume, on_event=note)

@@ -10,8 +10,15 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
-console = Console()
-err_console = Console(stderr=True)
+# Markup off: what we print holds paths, names and messages that may contain brackets
+# ("run[red].zarr"), which rich would read as style tags and drop. Style goes through `styled`.
+console = Console(markup=False, highlight=False)
+err_console = Console(stderr=True, markup=False, highlight=False)
+
+
+def styled(label: str, style: str, rest: str = "") -> Text:
+    """``label`` in ``style``, then ``rest`` as plain text (never read as markup)."""
+    return Text.assemble((label, style), rest)
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
@@ -21,13 +28,13 @@ def fail(message: str, code: int = 2) -> NoReturn:
     typed), and it is not wrapped at the terminal width, so what a script or a test reads does not
     depend on the terminal or on how long a path is.
     """
-    err_console.print(Text.assemble(("error:", "bold red"), " ", message), soft_wrap=True)
+    err_console.print(styled("error:", "bold red", f" {message}"), soft_wrap=True)
     raise typer.Exit(code)
 
 
-def warn(message: str) -> None:
-    """Print a warning to stderr: plain text, never wrapped (see :func:`fail`)."""
-    err_console.print(Text.assemble(("warning:", "bold yellow"), " ", message), soft_wrap=True)
+def warn(message: str, label: str = "warning:") -> None:
+    """Print a warning (or a note) to stderr: plain text, never wrapped (see :func:`fail`)."""
+    err_console.print(styled(label, "bold yellow", f" {message}"), soft_wrap=True)
 
 
 def print_json(payload: Any) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from crdagger.cli.common import console, fail, print_json
+from crdagger.cli.common import console, fail, print_json, styled
 
 
 def dagger(
@@ -48,7 +48,7 @@ def dagger(
         fail(str(e))
     tracker = get_tracker(no_track=no_track)
     with open_parent(tracker, "dagger", task, params={**asdict(cfg), "base": str(base)}) as parent:
-        note = None if json else (lambda name: console.print(f"[bold]{name}[/] …"))
+        note = None if json else (lambda name: console.print(styled(name, "bold", " …")))
         results = run_dagger(cfg, Path(base), tracker, parent, on_step=note)
     rows = [{"round": r.round, "store": str(r.store), "model": str(r.model), "collect_success": r.collect_success, "corrections": r.corrections} for r in results]
     if json:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from crdagger.cli.common import console, err_console, fail, print_json
+from crdagger.cli.common import console, err_console, fail, print_json, styled
 
 app = typer.Typer(help="Episode stores: info, validate, merge, plot, export.", no_args_is_help=True)
 
@@ -33,11 +33,14 @@ def _print_faulted(faulted: dict) -> None:
     if not faulted:
         return
     console.print(
-        f"[yellow]{len(faulted)} faulted episode(s)[/] (collected under a sensor or controller "
-        "fault; training skips them):"
+        styled(
+            f"{len(faulted)} faulted episode(s)",
+            "yellow",
+            " (collected under a sensor or controller fault; training skips them):",
+        )
     )
     for i, reason in faulted.items():
-        console.print(f"  episode {i}: {reason}", markup=False, highlight=False)
+        console.print(f"  episode {i}: {reason}")
 
 
 @app.command("info")
@@ -57,13 +60,17 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         return
     rate = f"{info['success_rate']:.0%}" if info["success_rate"] is not None else "-"
     console.print(
-        f"[bold]{info['path']}[/]  task [cyan]{info['task']}[/]  schema v{info['schema_version']}"
-        f"  {info['episodes']} episodes ({info['duration_s_total']:.1f} s)  success {rate}"
+        styled(str(info["path"]), "bold", f"  task {info['task']}  schema v{info['schema_version']}")
+        + f"  {info['episodes']} episodes ({info['duration_s_total']:.1f} s)  success {rate}"
         f"  {_human_bytes(info['bytes'])} on disk"
     )
     if info["corrupt_episodes"]:
         console.print(
-            f"[red]corrupt episodes:[/] {info['corrupt_episodes']} (run `crdagger data validate`)"
+            styled(
+                "corrupt episodes:",
+                "red",
+                f" {info['corrupt_episodes']} (run `crdagger data validate`)",
+            )
         )
     _print_faulted(info["faulted_episodes"])
     table = Table(title="streams")
@@ -86,7 +93,7 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
     console.print(modes)
     lab = info["labels"]
     if lab and "error" in lab:
-        console.print(f"[red]labels:[/] {lab['error']}")
+        console.print(styled("labels:", "red", f" {lab['error']}"))
     elif lab:
         cfg = lab.get("config") or {}
         console.print(
@@ -122,11 +129,11 @@ def validate_cmd(
         print_json(report.to_json())
     else:
         for note in report.notes:
-            console.print(f"note: {note}", markup=False, highlight=False)
+            console.print(f"note: {note}")
         for i, reason in report.faulted.items():
-            console.print(f"faulted: episode {i}: {reason}", markup=False, highlight=False)
+            console.print(f"faulted: episode {i}: {reason}")
         if report.ok:
-            console.print(f"[green]ok[/] {report.path}: {report.episodes} episodes")
+            console.print(styled("ok", "green", f" {report.path}: {report.episodes} episodes"))
         else:
             # One line per problem ("episode 3 stream 'robot' field 't': ..."): a table would
             # squeeze the message into a narrow column at 80 columns.
@@ -136,7 +143,7 @@ def validate_cmd(
                 highlight=False,
             )
             for p in report.problems:
-                err_console.print(f"  {p}", markup=False, highlight=False)
+                err_console.print(f"  {p}")
     if not report.ok:
         raise typer.Exit(1)
 
@@ -240,7 +247,7 @@ def export_cmd(
         print_json(report.to_json())
         return
     for note in report.notes:
-        console.print(f"[yellow]note:[/] {note}")
+        console.print(styled("note:", "yellow", f" {note}"))
     keys = ", ".join(f"{k} {tuple(v)}" for k, v in report.keys.items())
     console.print(
         f"wrote {report.out}: {len(report.episodes)} episodes, {report.steps} steps; {keys}"

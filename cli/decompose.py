@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from crdagger.cli.common import console, err_console, fail, print_json
+from crdagger.cli.common import console, fail, print_json, warn
 
 
 def decompose(
@@ -70,7 +70,7 @@ def decompose(
             reference=reference,  # type: ignore[arg-type]
             **kw,
         )
-        on_warning = None if json else (lambda w: err_console.print(f"[yellow]warning:[/] {w}"))
+        on_warning = None if json else (lambda w: warn(w))
         report = decompose_store(store, cfg, out=out, on_warning=on_warning)
     except (StoreError, ValueError) as e:
         fail(str(e))
@@ -83,7 +83,7 @@ def decompose(
             f"over {estimated['episodes']} episodes)"
         )
     for note in report.notes:
-        err_console.print(f"[yellow]note:[/] {note}")
+        warn(note, label="note:")
     table = Table(title=f"labels {report.run_id} in {report.store}")
     for col in ("episodes", "frames", "train", "correction", "zero-label", "segments", "warnings"):
         table.add_column(col, justify="right")

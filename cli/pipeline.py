@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from crdagger.cli.common import console, fail, print_json
+from crdagger.cli.common import console, fail, print_json, styled
 
 
 def pipeline(
@@ -115,7 +115,7 @@ def pipeline(
         console.print(f"resuming {state.directory} ({len(state.outputs)} steps done)")
     sizes = {k: {"value": getattr(cfg, k), "from": src} for k, src in sources.items()}
     if not json:
-        console.print(_sizes_line(cfg, sources), markup=False, highlight=False)
+        console.print(_sizes_line(cfg, sources))
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -131,7 +131,7 @@ def pipeline(
 
     def note(step, msg):
         if not json:
-            progress.console.print(f"[bold]{step:12s}[/] {msg}")
+            progress.console.print(styled(f"{step:12s}", "bold", f" {msg}"))
 
     def tick(step, done, total):
         if step not in bars:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from crdagger.cli.common import console, err_console, fail, print_json
+from crdagger.cli.common import console, fail, print_json, warn
 
 if TYPE_CHECKING:
     from crdagger.reports.common import Report
@@ -138,7 +138,7 @@ def _log(report: Report, task: str, out_dir: Path, no_track: bool, params: dict)
             log_report(run, report, out_dir)
             return run.run_id
     except TrackingError as e:
-        err_console.print(f"[yellow]warning:[/] not logged ({e}); the report is in {out_dir}")
+        warn(f"not logged ({e}); the report is in {out_dir}")
         return None
 
 

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import typer
 from rich.text import Text
 
-from crdagger.cli.common import console, err_console, fail, print_json, warn
+from crdagger.cli.common import console, err_console, fail, print_json, styled, warn
 
 app = typer.Typer(
     help="Tracked runs: list, show, compare, sync pending runs.", no_args_is_help=True
@@ -282,7 +282,7 @@ def ui(
         else:
             typer.echo(shlex.join(cmd))  # plain, unwrapped: copy-pastable
         return
-    err_console.print(f"MLflow UI at [bold]{url}[/] (Ctrl-C stops it)")
+    err_console.print(styled("MLflow UI at ", "", url) + " (Ctrl-C stops it)")
     try:
         rc = subprocess.call(cmd, env=ui_env())
     except KeyboardInterrupt:

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from crdagger.cli.common import console, err_console, fail, print_json
+from crdagger.cli.common import console, err_console, fail, print_json, styled
 
 
 def train(
@@ -139,7 +139,8 @@ def train(
         return
     f = result.fit
     console.print(
-        f"[bold green]trained[/] {result.method} for {result.task}: {f.steps} steps "
+        styled("trained", "bold green", f" {result.method} for {result.task}: ")
+        + f"{f.steps} steps "
         f"({f.steps_per_s:.1f}/s), best val loss "
         f"{'n/a' if f.best_val_loss is None else f'{f.best_val_loss:.4f}'} at step {f.best_step}; "
         f"{result.n_train_episodes}+{result.n_val_episodes} episodes, "
