@@ -96,8 +96,11 @@ def test_resume_accepts_a_study_started_before_a_setting_existed(tmp_path, monke
     from crdagger.workspace import MissingStepError
 
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    from crdagger.studies.ablate.driver import resolve_task_sizes
+
     cfg = AblationConfig(study="sampling", task="gear-insert")
-    old = {k: v for k, v in cfg.identity().items() if k != "lookahead_ms"}
+    # a study's state holds its settings as resolved (the task's epochs filled in)
+    old = {k: v for k, v in resolve_task_sizes(cfg).identity().items() if k != "lookahead_ms"}
     d = tmp_path / "data" / "ablations" / "sampling-gear-insert-20260101T000000000000Z"
     d.mkdir(parents=True)
     ablate.AblationState(directory=d, config=old).save()
@@ -253,3 +256,16 @@ def test_cli_names_a_spec_file_that_is_not_utf8(tmp_path):
     assert r.exit_code == 2, r.output
     assert r.exception is None or isinstance(r.exception, SystemExit)
     assert f"{p}: not valid TOML: byte 15 is not UTF-8 (0xdc)" in out
+
+
+def test_epochs_left_open_come_from_the_task():
+    from crdagger.studies.ablate.driver import resolve_task_sizes
+
+    book = resolve_task_sizes(AblationConfig(study="update-method", task="book-flip"))
+    assert (book.residual_epochs, book.retrain_epochs) == (40, 30)  # the book's measured sizes
+    gear = resolve_task_sizes(AblationConfig(study="update-method", task="gear-insert"))
+    assert (gear.residual_epochs, gear.retrain_epochs) == (40, 90)
+    mine = resolve_task_sizes(
+        AblationConfig(study="update-method", task="book-flip", retrain_epochs=7)
+    )
+    assert (mine.residual_epochs, mine.retrain_epochs) == (40, 7)  # a spec or flag wins

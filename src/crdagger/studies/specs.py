@@ -128,7 +128,9 @@ class AblationConfig:
     episode_s: cap on each episode's duration [s] (None: the task's); for smoke runs only — a
         capped episode usually cannot finish the task.
     rounds: multi-batch: number of batches; batch-size: updates after the warm-up batch.
-    residual_epochs, retrain_epochs, finetune_epochs: epochs per update method family.
+    residual_epochs, retrain_epochs, finetune_epochs: epochs per update method family (None:
+        the task's measured sizes, :class:`~crdagger.sim.tasks.base.TrainingDefaults` —
+        the residual's, the base's for retraining from scratch — and 30 for finetuning).
     batch_size, max_steps: fit overrides (None: :class:`~crdagger.training.fit.FitConfig`'s).
     kl_weight: finetune-kl's regulariser weight.
     strategy: decomposition strategy of the studies that do not vary it (None: the task's, as
@@ -156,8 +158,8 @@ class AblationConfig:
     eval_episodes: int | None = None
     episode_s: float | None = None
     rounds: int = 3
-    residual_epochs: int = 60
-    retrain_epochs: int = 100
+    residual_epochs: int | None = None
+    retrain_epochs: int | None = None
     finetune_epochs: int = 30
     batch_size: int | None = None
     max_steps: int | None = None
@@ -176,17 +178,17 @@ class AblationConfig:
             )
         if self.ray_address is not None and self.executor != "ray":
             raise SpecError(f'ray_address needs executor = "ray", got executor {self.executor!r}')
-        for k in (
-            "seeds",
-            "workers",
-            "rounds",
-            "residual_epochs",
-            "retrain_epochs",
-            "finetune_epochs",
-        ):
+        for k in ("seeds", "workers", "rounds", "finetune_epochs"):
             if getattr(self, k) < 1:
                 raise SpecError(f"{k} must be >= 1, got {getattr(self, k)}")
-        for k in ("episodes", "eval_episodes", "batch_size", "max_steps"):
+        for k in (
+            "episodes",
+            "eval_episodes",
+            "batch_size",
+            "max_steps",
+            "residual_epochs",
+            "retrain_epochs",
+        ):
             v = getattr(self, k)
             if v is not None and v < 1:
                 raise SpecError(f"{k} must be >= 1, got {v}")

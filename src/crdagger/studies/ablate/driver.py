@@ -112,22 +112,35 @@ def run_ablation(
     Failed jobs do not stop the others (their dependants are skipped); they are listed in
     ``result.failed`` and rerun by ``resume=True``.
     """
-    from crdagger.sim.tasks import get_task
     from crdagger.studies.executors import make_executor
 
     t0 = time.perf_counter()
     note = on_event or (lambda what, job, msg: None)
-    task = cfg.task or workspace.default_task()
-    try:
-        get_task(task)
-    except KeyError as e:
-        raise SpecError(str(e.args[0])) from None
-    cfg = replace(cfg, task=task)
+    cfg = resolve_task_sizes(cfg)
     executor = make_executor(cfg.executor, cfg.workers, cfg.ray_address)  # fails early (no Ray)
     try:
         return _run(cfg, tracker, executor, resume, note, t0)
     finally:
         executor.close()
+
+
+def resolve_task_sizes(cfg: AblationConfig) -> AblationConfig:
+    """``cfg`` with its task (None: the workspace's default) and the epochs it left open set
+    from that task's measured sizes: the residual's, and the base's for retraining from scratch."""
+    from crdagger.sim.tasks import get_task, training_defaults
+
+    task = cfg.task or workspace.default_task()
+    try:
+        get_task(task)
+    except KeyError as e:
+        raise SpecError(str(e.args[0])) from None
+    sizes = training_defaults(task)
+    return replace(
+        cfg,
+        task=task,
+        residual_epochs=cfg.residual_epochs or sizes.residual_epochs,
+        retrain_epochs=cfg.retrain_epochs or sizes.base_epochs,
+    )
 
 
 def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
