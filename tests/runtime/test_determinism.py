@@ -1,0 +1,186 @@
+"""Same seeds, same results, bit for bit: digests of every recorded stream of a few fixed-seed
+episodes, through the public collection API, on both tasks.
+
+Speed work on the 500 Hz path (robot, controller, human, recording) must not change a single
+bit of what an episode records, or stored studies stop being reproducible. The expected
+digests were computed on the code before that work; a change that is *meant* to change results
+updates them (``python tests/runtime/test_determinism.py`` prints the current ones).
+
+Covered: expert demos, delta corrections with the scripted ``degraded-expert`` and the
+simulated human (both tasks), one gear episode with injected sensor faults and latency jitter
+(the fault paths of the simulated arm), and one short gear episode of the three-rate policy
+stack (a tiny seeded base with a small random residual: the path evaluation spends its time in).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from crdagger.runtime.collect import CollectConfig, collect
+from crdagger.runtime.episode import RuntimeConfig
+from crdagger.sim.robot import FaultInjection
+from crdagger.sim.tasks import get_task
+
+FAULTS = "spike:0.005,dropout:0.01,jitter-ms:4,seed:3"
+RUNS = {
+    "gear-insert/expert": ("gear-insert", "expert", 2, None),
+    "gear-insert/delta": ("gear-insert", "delta", 2, None),
+    "gear-insert/delta+faults": ("gear-insert", "delta", 1, FAULTS),
+    "book-flip/expert": ("book-flip", "expert", 1, None),
+    "book-flip/delta": ("book-flip", "delta", 1, None),
+    "gear-insert/stack": ("gear-insert", "stack", 1, None),
+}
+
+# Computed on commit 8d4a77a, before the speed work of issue 18.
+EXPECTED: dict[str, list[dict[str, str]]] = {
+    "gear-insert/expert": [
+        {
+            "buttons": "bcd43db257bff39a",
+            "human_wrench": "53074b67fbf51600",
+            "obs": "4cb6ddd9fbe2f721",
+            "robot": "0c7d9160318218f3",
+            "meta": "20bcbcd113ef395f",
+        },
+        {
+            "buttons": "bcd43db257bff39a",
+            "human_wrench": "0361beb984d86eea",
+            "obs": "4f368614c2344715",
+            "robot": "7b523adbd6f29afb",
+            "meta": "19345fc63c7558e0",
+        },
+    ],
+    "gear-insert/delta": [
+        {
+            "buttons": "2bf299421dc8c56a",
+            "human_wrench": "5fc6d57414d7f509",
+            "obs": "09af5b84aad669af",
+            "robot": "d01fe15ce7efa832",
+            "meta": "989eb5e5c9eb63e4",
+        },
+        {
+            "buttons": "875272f5e926cf0c",
+            "human_wrench": "56f14a7aa7a0e678",
+            "obs": "7ce3d0600b4889e8",
+            "robot": "a3192bd44559e282",
+            "meta": "707f357315a00d64",
+        },
+    ],
+    "gear-insert/delta+faults": [
+        {
+            "buttons": "759a5ae8d95fa64b",
+            "human_wrench": "04a99466827bb6be",
+            "obs": "95faf7c8190c8297",
+            "robot": "11941e3fb42b7f83",
+            "meta": "bfdf70db6755b530",
+        }
+    ],
+    "book-flip/expert": [
+        {
+            "buttons": "bcd43db257bff39a",
+            "human_wrench": "f475afce435a6971",
+            "obs": "c0e1e03fffad587b",
+            "robot": "e411886629f3f38b",
+            "meta": "4dc22fb3024784cc",
+        }
+    ],
+    "book-flip/delta": [
+        {
+            "buttons": "d623e8349033e96e",
+            "human_wrench": "06b37fdfc35c3d8a",
+            "obs": "ffc42de1e1b63b28",
+            "robot": "0ec0ef24e071b8ea",
+            "meta": "ee4e250a4d96586b",
+        }
+    ],
+    "gear-insert/stack": [
+        {
+            "base_commands": "6a97579deaa1500a",
+            "buttons": "bcd43db257bff39a",
+            "human_wrench": "8afe42c6ddd11f70",
+            "obs": "d82b42a135b890c9",
+            "residual": "01ee4c28c0abf6be",
+            "robot": "492db57950692ebb",
+            "meta": "1c1bc92042e24931",
+        }
+    ],
+}
+
+
+def _digest_stream(fields: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(fields):
+        a = np.ascontiguousarray(fields[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _digests(rec) -> dict[str, str]:
+    out = {name: _digest_stream(fields) for name, fields in sorted(rec.streams.items())}
+    meta = {k: v for k, v in rec.meta.items() if k != "wall_time_s"}  # the only clock reading
+    out["meta"] = hashlib.sha256(
+        json.dumps(meta, sort_keys=True, default=repr).encode()
+    ).hexdigest()[:16]
+    return out
+
+
+def _stack_episode(task):
+    """2 s of a seeded, untrained base + residual stack (both networks tiny; the residual's
+    output layer scaled down so its deltas stay small and the controller never faults)."""
+    import torch
+
+    from crdagger import geometry
+    from crdagger.policies.base import BasePolicy
+    from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+    from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
+    from crdagger.policies.residual_runner import ResidualRunner, ResidualTiming
+    from crdagger.runtime.episode import run_episode
+    from crdagger.runtime.stack import PolicyStack
+
+    torch.manual_seed(0)
+    case = task.test_case(0)
+    base = DiffusionPolicy(
+        DiffusionConfig(
+            obs_dim=task.obs_dim, down_dims=(16, 32), encoder_hidden=(32,), embed_dim=16
+        )
+    )
+    physics = task.make_physics(case)
+    task.reset(physics, np.random.default_rng(0))
+    obs = np.stack([task.observe(physics, np.random.default_rng(k)) for k in range(8)])
+    obs = torch.tensor(obs, dtype=torch.float32)[:, None].repeat(1, 2, 1)
+    p9 = torch.tensor(geometry.matrix_to_pose9(physics.robot.tcp_pose()), dtype=torch.float32)
+    base.fit_normalizers(obs, p9 + 0.002 * torch.randn(64, 32, 9))
+    res = CompliantResidualPolicy(ResidualConfig(embed_dim=16))
+    with torch.no_grad():
+        res.head[-1].weight.mul_(0.01)
+        res.head[-1].bias.zero_()
+        res.action_mean.copy_(torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0] + [0.0] * 6))
+    runner = ResidualRunner(res.eval(), ResidualTiming(lookahead_s=0.028), seed=4)
+    stack = PolicyStack(BasePolicy(base.eval(), seed=1), runner, seed=3)
+    return run_episode(task, case, stack, seed=3, config=RuntimeConfig(duration_s=2.0))
+
+
+def run(label: str) -> list[dict[str, str]]:
+    task_name, mode, episodes, faults = RUNS[label]
+    if mode == "stack":
+        return [_digests(_stack_episode(get_task(task_name)))]
+    runtime = RuntimeConfig(faults=FaultInjection.parse(faults) if faults else None)
+    cfg = CollectConfig(
+        mode=mode, policy="degraded-expert", episodes=episodes, seed=11, runtime=runtime
+    )
+    recs = []
+    collect(get_task(task_name), cfg, on_episode=lambda i, rec: recs.append(rec))
+    return [_digests(rec) for rec in recs]
+
+
+@pytest.mark.parametrize("label", list(RUNS))
+def test_recorded_streams_are_bit_identical_for_the_same_seeds(label):
+    assert run(label) == EXPECTED[label]
+
+
+if __name__ == "__main__":
+    print(json.dumps({label: run(label) for label in RUNS}, indent=4))
