@@ -1,11 +1,16 @@
-"""Cost of the diffusion base policy, as ratios to its budgets (DESIGN.md §6).
+"""Cost of the policies, as ratios to their budgets (DESIGN.md §6).
 
     python benchmarks/bench_policies.py [--threads 2] [--obs-dim 12] [--representation relative]
                                         [--json]
 
-Prints the batch-1 inference time of one re-plan (encode + 16 DDIM denoiser steps -> 32 poses)
-as a ratio to the 1 s budget and to the 50 ms target, the parameter count, and training speed
-(optimiser steps/s and samples/s at batch 128). Best of several repeats: the machine is shared.
+Diffusion base policy: the batch-1 inference time of one re-plan (encode + 16 DDIM denoiser
+steps -> 32 poses) as a ratio to the 1 s budget and to the 50 ms target, the parameter count,
+and training speed (optimiser steps/s and samples/s at batch 128).
+
+Compliant residual: one batch-1 step as the 50 Hz stack calls it (``ResidualRunner.predict``:
+numpy embedding, pose history and force window in -> 5 delta poses and target wrenches out),
+per head, as a ratio to the 20 ms budget and to the 1 ms target. Best of several repeats: the
+machine is shared.
 """
 
 from __future__ import annotations
@@ -14,12 +19,16 @@ import argparse
 import json
 import time
 
+import numpy as np
 import torch
 
 from crdagger.policies.base import BasePolicy
 from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy, relative_layout
+from crdagger.policies.residual import HEADS, CompliantResidualPolicy, ResidualConfig
+from crdagger.policies.residual_runner import ResidualRunner, ResidualTiming
 
 BUDGET_S, TARGET_S = 1.0, 0.050
+RESIDUAL_BUDGET_S, RESIDUAL_TARGET_S = 0.020, 0.001
 
 
 def _best(fn, n: int, repeats: int) -> float:
@@ -87,6 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
         opt.step()
 
     step_s = _best(step, n=5, repeats=3)
+    residual = {head: _residual_step_s(cfg.embed_dim, head) for head in HEADS}
     out = {
         "threads": args.threads,
         "obs_dim": cfg.obs_dim,
@@ -103,6 +113,15 @@ def main(argv: list[str] | None = None) -> dict:
         "train_batch": args.batch,
         "train_steps_per_s": 1.0 / step_s,
         "train_samples_per_s": args.batch / step_s,
+        "residual": {
+            head: {
+                "parameters": p,
+                "step_batch1_s": t,
+                "step_ratio_to_budget_20ms": t / RESIDUAL_BUDGET_S,
+                "step_ratio_to_target_1ms": t / RESIDUAL_TARGET_S,
+            }
+            for head, (p, t) in residual.items()
+        },
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -121,7 +140,26 @@ def main(argv: list[str] | None = None) -> dict:
             f"  training at batch {args.batch}: {out['train_steps_per_s']:.1f} steps/s "
             f"({out['train_samples_per_s']:.0f} samples/s)"
         )
+        for head, r in out["residual"].items():
+            print(
+                f"compliant residual, {head} head ({r['parameters']:,} parameters): batch-1 step "
+                f"{r['step_batch1_s'] * 1e3:.2f} ms = {r['step_ratio_to_budget_20ms']:.3f} x "
+                f"the 20 ms budget, {r['step_ratio_to_target_1ms']:.2f} x the 1 ms target"
+            )
     return out
+
+
+def _residual_step_s(embed_dim: int, head: str) -> tuple[int, float]:
+    """(parameters, seconds) of one batch-1 residual step at the default sample geometry."""
+    model = CompliantResidualPolicy(ResidualConfig(embed_dim=embed_dim, head=head)).eval()
+    runner = ResidualRunner(model, ResidualTiming(lookahead_s=0.1), seed=0)
+    g = runner.geometry
+    rng = np.random.default_rng(0)
+    emb = rng.standard_normal(embed_dim).astype(np.float32)
+    poses9 = np.tile([0.0, 0, 0, 1, 0, 0, 0, 1, 0], (g.pose_history, 1))
+    wrench = rng.standard_normal((g.force_window, 6))
+    n_params = sum(p.numel() for p in model.parameters())
+    return n_params, _best(lambda: runner.predict(emb, poses9, wrench), n=50, repeats=5)
 
 
 if __name__ == "__main__":
