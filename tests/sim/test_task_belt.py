@@ -1,0 +1,127 @@
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from crdagger.runtime import run_episode
+from crdagger.sim.tasks.belt_assembly import (
+    BOARD_POSITIONS,
+    GRASP_ANGLES_DEG,
+    MAX_STRETCH,
+    SEATED_WRAP_RAD,
+    BeltAssemblyTask,
+)
+
+
+@pytest.fixture(scope="module")
+def task():
+    return BeltAssemblyTask()
+
+
+def _state(task, case, points=None, grasped=True):
+    """Physics of ``case`` with the belt placed at ``points`` (hand-made), at rest."""
+    ph = task.make_physics(case)
+    task.reset(ph, np.random.default_rng(0))
+    if points is not None:
+        task.set_belt_points(ph, points(ph) if callable(points) else points)
+    task.set_grasp(ph, grasped)
+    mujoco.mj_forward(ph.model, ph.data)
+    return ph
+
+
+def test_32_cases_are_16_conditions_twice_and_bad_indices_are_refused(task):
+    cases = task.test_cases()
+    assert len(cases) == 32 and [c.index for c in cases] == list(range(32))
+    conditions = [(c.board_xy, c.grasp_angle_deg) for c in cases]
+    assert set(conditions) == {(b, g) for b in BOARD_POSITIONS for g in GRASP_ANGLES_DEG}
+    assert all(conditions.count(k) == 2 for k in set(conditions))
+    assert len({c.seed for c in cases}) == 32  # two rollouts of a condition differ
+    with pytest.raises(IndexError, match="valid: 0..31"):
+        task.test_case(32)
+    with pytest.raises(ValueError, match="unknown case fields"):
+        task.case_from_json({**cases[0].to_json(), "pulley": 3})
+    assert task.case_from_json(cases[7].to_json()) == cases[7]
+    dep = task.deployment_cases(10, np.random.default_rng(1))
+    assert all(c.split == "deploy" for c in dep)
+    assert not {c.seed for c in dep} & {c.seed for c in cases}
+
+
+def test_stage_predicates_on_hand_made_states(task):
+    case = task.test_case(3)
+    # The start: the loop lies on the board around the small pulley, grasped: no stage.
+    ph = _state(task, case)
+    h = task.new_history()
+    task.update_history(ph, h)
+    assert not any(task.stage_results(ph, h).values())
+    assert task.wrap_rad(ph, "small") == 0.0 and not task.tunnelled(ph)
+    # Laid in both grooves and let go, at rest: every stage.
+    ph = _state(task, case, task.seated_points, grasped=False)
+    np.testing.assert_allclose(task.belt_points(ph), task.seated_points(ph), atol=1e-9)
+    assert task.wrap_rad(ph, "small") >= SEATED_WRAP_RAD
+    assert task.wrap_rad(ph, "big") >= math.radians(170)
+    assert not task.tunnelled(ph) and abs(task.stretch(ph)) < MAX_STRETCH
+    h = task.new_history()
+    task.update_history(ph, h)
+    assert all(task.stage_results(ph, h).values())
+    # The same belt still in the fingers: seated but not released.
+    ph = _state(task, case, task.seated_points, grasped=True)
+    h = task.new_history()
+    task.update_history(ph, h)
+    r = task.stage_results(ph, h)
+    assert r["tightened"] and not r["released_seated"]
+    # Missed slotting: the big pulley's side of the belt 8 mm too high (on the top flange).
+    ph = _state(task, case, lambda p: task.seated_points(p, lift_m=0.008), grasped=False)
+    h = task.new_history()
+    task.update_history(ph, h)
+    assert task.wrap_rad(ph, "big") == 0.0
+    assert task.stage_results(ph, h) == {
+        "on_small_pulley": True,
+        "slotted_on_big_pulley": False,
+        "tightened": False,
+        "released_seated": False,
+    }
+
+    # A belt vertex inside the big pulley's flange is tunnelling.
+    def through(p):
+        pts = task.seated_points(p)
+        c = p.data.xpos[p.ids["big"]]
+        pts[len(pts) // 4] = c + np.array([0.02, 0.0, 0.017])
+        return pts
+
+    assert task.tunnelled(_state(task, case, through))
+
+
+def test_expert_assembles_the_belt_with_sane_physics(task):
+    case = task.test_case(9)
+    rec = run_episode(task, case, task.expert(case, np.random.default_rng(9)), seed=9)
+    m = rec.meta
+    assert m["success"], m["stage_results"]
+    assert m["fault"] is None
+    assert m["health"]["finite"] and m["health"]["warnings"] == {}
+    # Contact penetration stays within the belt's radius (2 mm): nothing passed through.
+    assert m["health"]["max_penetration_m"] < 0.003
+
+
+def test_physics_sanity_over_an_expert_run(task):
+    """Step an expert episode by hand: no NaN, no tunnelling through a flange, bounded stretch."""
+    case = task.test_case(20)
+    ph = task.make_physics(case)
+    rng = np.random.default_rng(0)
+    task.reset(ph, rng)
+    pol = task.expert(case, np.random.default_rng(20))
+    pol.reset(ph)
+    h = task.new_history()
+    worst = 0.0
+    obs = task.observe(ph, rng)
+    for k in range(int(9.0 / ph.robot.dt_s)):
+        T, _ = pol.act(k * ph.robot.dt_s, ph, obs)
+        ph.robot.command(T)
+        ph.robot.step()
+        if k % 10 == 0:
+            task.update_history(ph, h)
+            assert np.isfinite(task.belt_points(ph)).all()
+            assert not task.tunnelled(ph), k
+            worst = max(worst, abs(task.stretch(ph)))
+    assert worst < MAX_STRETCH
+    assert int(sum(w.number for w in ph.data.warning)) == 0
