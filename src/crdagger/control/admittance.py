@@ -232,9 +232,16 @@ class AdmittanceController:
             )
         if wrench_ref is not None:
             wr = wrench_ref.tolist() if isinstance(wrench_ref, np.ndarray) else list(wrench_ref)
-            if not math.isfinite(sum(x * x for x in wr)):
+            if not math.isfinite(
+                wr[0] * wr[0]
+                + wr[1] * wr[1]
+                + wr[2] * wr[2]
+                + wr[3] * wr[3]
+                + wr[4] * wr[4]
+                + wr[5] * wr[5]
+            ):
                 return self._hold("non-finite reference wrench")
-            w = [w[i] - wr[i] for i in range(6)]
+            w = [w[0] - wr[0], w[1] - wr[1], w[2] - wr[2], w[3] - wr[3], w[4] - wr[4], w[5] - wr[5]]
         T = T_ref.tolist() if isinstance(T_ref, np.ndarray) else T_ref
         r0, r1, r2 = T[0], T[1], T[2]
         if not math.isfinite(sum(r0) + sum(r1) + sum(r2)):
@@ -244,7 +251,9 @@ class AdmittanceController:
 
         R, p, v, dt = self._R, self._p, self._v, c.dt_s
         K, D, iM = self._K, self._D, self._inv_M
-        acc = [w[i] * iM[i] for i in range(6)]
+        # Unrolled rather than comprehensions over range(6): the same float operations in the
+        # same order (so the same bits), without a Python loop per 6-vector.
+        acc = [w[0] * iM[0], w[1] * iM[1], w[2] * iM[2], w[3] * iM[3], w[4] * iM[4], w[5] * iM[5]]
         if not self.jogging:
             # Spring in the tool frame: R^T (p_ref - p) and log(R^T R_ref).
             e = [p_ref[0] - p[0], p_ref[1] - p[1], p_ref[2] - p[2]]
@@ -260,7 +269,7 @@ class AdmittanceController:
             if ts > c.max_spring_torque_nm:
                 k = c.max_spring_torque_nm / ts
                 st = [st[0] * k, st[1] * k, st[2] * k]
-            dv = [-x for x in v]
+            dv = [-v[0], -v[1], -v[2], -v[3], -v[4], -v[5]]
             if self._have_ref_prev:
                 pp = self._p_ref_prev
                 dp = [p_ref[0] - pp[0], p_ref[1] - pp[1], p_ref[2] - pp[2]]
@@ -278,20 +287,33 @@ class AdmittanceController:
                     vt = _mtv(R, dp)
                     wt = _mtv(R, _mv(self._R_ref_prev, dth))
                     idt = 1.0 / dt
-                    for i in range(3):
-                        dv[i] += vt[i] * idt
-                        dv[3 + i] += wt[i] * idt
+                    dv[0] += vt[0] * idt
+                    dv[1] += vt[1] * idt
+                    dv[2] += vt[2] * idt
+                    dv[3] += wt[0] * idt
+                    dv[4] += wt[1] * idt
+                    dv[5] += wt[2] * idt
             self._p_ref_prev = p_ref
             self._R_ref_prev = R_ref
             self._have_ref_prev = True
-            s6 = sf + st
-            for i in range(6):
-                acc[i] += (s6[i] + D[i] * dv[i]) * iM[i]
+            acc[0] += (sf[0] + D[0] * dv[0]) * iM[0]
+            acc[1] += (sf[1] + D[1] * dv[1]) * iM[1]
+            acc[2] += (sf[2] + D[2] * dv[2]) * iM[2]
+            acc[3] += (st[0] + D[3] * dv[3]) * iM[3]
+            acc[4] += (st[1] + D[4] * dv[4]) * iM[4]
+            acc[5] += (st[2] + D[5] * dv[5]) * iM[5]
         else:
             for i in range(6):
                 acc[i] -= D[i] * v[i] * iM[i]
 
-        v = [v[i] + acc[i] * dt for i in range(6)]
+        v = [
+            v[0] + acc[0] * dt,
+            v[1] + acc[1] * dt,
+            v[2] + acc[2] * dt,
+            v[3] + acc[3] * dt,
+            v[4] + acc[4] * dt,
+            v[5] + acc[5] * dt,
+        ]
         sp2 = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         if sp2 > c.max_speed_m_s:
             k = c.max_speed_m_s / sp2
@@ -300,10 +322,11 @@ class AdmittanceController:
         if wn > c.max_angular_speed_rad_s:
             k = c.max_angular_speed_rad_s / wn
             v[3], v[4], v[5] = v[3] * k, v[4] * k, v[5] * k
-        dpw = _mv(R, v[:3])
+        dpw = _mv(R, v)
         p = [p[0] + dpw[0] * dt, p[1] + dpw[1] * dt, p[2] + dpw[2] * dt]
         lo, hi = self._lo, self._hi
-        if any(p[i] < lo[i] or p[i] > hi[i] for i in range(3)):
+        x, y, z = p
+        if x < lo[0] or x > hi[0] or y < lo[1] or y > hi[1] or z < lo[2] or z > hi[2]:
             p = [min(max(p[i], lo[i]), hi[i]) for i in range(3)]
             v[0] = v[1] = v[2] = 0.0  # stop at the boundary rather than push through it
         self._p, self._v = p, v
@@ -314,7 +337,12 @@ class AdmittanceController:
             R = (u @ vt_).tolist()
         self._R = R
         out = self._T_out
-        out[:3, :3], out[:3, 3] = R, p
+        r0, r1, r2 = R
+        out[:3] = [  # one assignment of the 3x4 block (two slice assignments cost twice)
+            [r0[0], r0[1], r0[2], p[0]],
+            [r1[0], r1[1], r1[2], p[1]],
+            [r2[0], r2[1], r2[2], p[2]],
+        ]
         return out
 
 
@@ -337,17 +365,47 @@ def _mtv(A, x):
 
 
 def _mm(A, B):
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
     return [
-        [A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)]
-        for i in range(3)
+        [
+            a00 * b00 + a01 * b10 + a02 * b20,
+            a00 * b01 + a01 * b11 + a02 * b21,
+            a00 * b02 + a01 * b12 + a02 * b22,
+        ],
+        [
+            a10 * b00 + a11 * b10 + a12 * b20,
+            a10 * b01 + a11 * b11 + a12 * b21,
+            a10 * b02 + a11 * b12 + a12 * b22,
+        ],
+        [
+            a20 * b00 + a21 * b10 + a22 * b20,
+            a20 * b01 + a21 * b11 + a22 * b21,
+            a20 * b02 + a21 * b12 + a22 * b22,
+        ],
     ]
 
 
 def _mtm(A, B):
     """A^T B."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
     return [
-        [A[0][i] * B[0][j] + A[1][i] * B[1][j] + A[2][i] * B[2][j] for j in range(3)]
-        for i in range(3)
+        [
+            a00 * b00 + a10 * b10 + a20 * b20,
+            a00 * b01 + a10 * b11 + a20 * b21,
+            a00 * b02 + a10 * b12 + a20 * b22,
+        ],
+        [
+            a01 * b00 + a11 * b10 + a21 * b20,
+            a01 * b01 + a11 * b11 + a21 * b21,
+            a01 * b02 + a11 * b12 + a21 * b22,
+        ],
+        [
+            a02 * b00 + a12 * b10 + a22 * b20,
+            a02 * b01 + a12 * b11 + a22 * b21,
+            a02 * b02 + a12 * b12 + a22 * b22,
+        ],
     ]
 
 

@@ -31,6 +31,9 @@ from crdagger import geometry
 from crdagger.control.so3 import exp_so3, log_so3
 from crdagger.sim.scene import SERVO_JOINTS
 
+_EYE4 = np.eye(4)
+_TWIST_ORDER = np.array([3, 4, 5, 0, 1, 2])  # MuJoCo's [rot, lin] -> our [lin, rot]
+
 
 class Robot(Protocol):
     """What the runtime needs from any robot, simulated or real."""
@@ -171,7 +174,7 @@ class SimRobot:
         self._act = np.array([name2id(m, ob.mjOBJ_ACTUATOR, j) for j in SERVO_JOINTS])
         # Velocity feed-forward through a position servo: ctrl = q* + (kv/kp) q*' cancels the
         # servo's damping term at the target velocity, so it tracks without steady lag.
-        self._ff = m.actuator_biasprm[self._act, 2] / -m.actuator_biasprm[self._act, 1]
+        self._ff = (m.actuator_biasprm[self._act, 2] / -m.actuator_biasprm[self._act, 1]).tolist()
         self._flange = name2id(m, ob.mjOBJ_BODY, "flange")
         self._tool = name2id(m, ob.mjOBJ_BODY, "tool")
         self._handle = name2id(m, ob.mjOBJ_BODY, "handle")
@@ -193,7 +196,7 @@ class SimRobot:
         # Mass properties below each sensor, for gravity compensation (a real F/T is biased).
         self._m_wrist = float(m.body_subtreemass[self._tool])
         self._m_handle = float(m.body_subtreemass[self._handle])
-        self._q_target = np.zeros(6)
+        self._q_target = [0.0] * 6
         self._queue: deque[np.ndarray] = deque()
         self._delay_steps = int(round(self.servo.latency_s / self.dt_s))
         self._servo_T = T_w_tcp.copy()
@@ -224,7 +227,7 @@ class SimRobot:
         return T
 
     def _site_pose(self, sid: int) -> np.ndarray:
-        T = np.eye(4)
+        T = _EYE4.copy()  # a copy of a constant is faster than np.eye (read every tick)
         T[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
         T[:3, 3] = self.data.site_xpos[sid]
         return T
@@ -239,22 +242,30 @@ class SimRobot:
         return float(self.data.time)
 
     # -- commands ------------------------------------------------------------------------
-    def _joint_targets(self, T_world_tcp: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
+    def _joint_targets(self, T_world_tcp: np.ndarray, q_prev) -> list[float]:
         """Joint values placing the TCP at ``T_world_tcp``: flange position and Ry·Rx·Rz angles
         (closed form), each angle unwrapped to the branch nearest ``q_prev``."""
-        T = T_world_tcp @ self._T_tcp_flange
-        R = T[:3, :3].tolist()
-        a = math.atan2(R[0][2], R[2][2])
-        b = math.asin(min(1.0, max(-1.0, -R[1][2])))
-        c = math.atan2(R[1][0], R[1][1])
-        q = np.array([T[0, 3], T[1, 3], T[2, 3], a, b, c])
-        q[3:] = q_prev[3:] + (q[3:] - q_prev[3:] + np.pi) % (2 * np.pi) - np.pi
-        return q
+        T = (T_world_tcp @ self._T_tcp_flange).tolist()
+        a = math.atan2(T[0][2], T[2][2])
+        b = math.asin(min(1.0, max(-1.0, -T[1][2])))
+        c = math.atan2(T[1][0], T[1][1])
+        # Plain floats: the operations of numpy's ``p + (q - p + pi) % 2pi - pi`` (Python's
+        # float % is numpy's remainder), so the same bits without numpy's per-call overhead.
+        p3, p4, p5 = q_prev[3], q_prev[4], q_prev[5]
+        pi, two_pi = math.pi, 2.0 * math.pi
+        return [
+            T[0][3],
+            T[1][3],
+            T[2][3],
+            p3 + (a - p3 + pi) % two_pi - pi,
+            p4 + (b - p4 + pi) % two_pi - pi,
+            p5 + (c - p5 + pi) % two_pi - pi,
+        ]
 
     def reset(self, T_world_tcp: np.ndarray) -> None:
         """Place the arm at a TCP pose at rest and clear the command queue."""
         T_world_tcp = np.asarray(T_world_tcp, dtype=float)
-        q = self._joint_targets(T_world_tcp, np.zeros(6))
+        q = self._joint_targets(T_world_tcp, [0.0] * 6)
         self.data.qpos[self._qadr] = q
         self.data.qvel[self._vadr] = 0.0
         self.data.ctrl[self._act] = q
@@ -305,10 +316,19 @@ class SimRobot:
             lag = self.servo.lag_s
             a = 1.0 if lag <= 0 else self.dt_s / (lag + self.dt_s)
             S = self._servo_T
-            S[:3, 3] += a * (target[:3, 3] - S[:3, 3])
-            S[:3, :3] = S[:3, :3] @ exp_so3(a * log_so3(S[:3, :3].T @ target[:3, :3]))
+            # Plain floats where numpy would work on 3 or 6 values (the same operations in the
+            # same order, so the same bits); the matrix products stay numpy's.
+            s, g = S[:3, 3].tolist(), target[:3, 3].tolist()
+            S[:3, 3] = [
+                s[0] + a * (g[0] - s[0]),
+                s[1] + a * (g[1] - s[1]),
+                s[2] + a * (g[2] - s[2]),
+            ]
+            w = log_so3(S[:3, :3].T @ target[:3, :3]).tolist()
+            S[:3, :3] = S[:3, :3] @ exp_so3((a * w[0], a * w[1], a * w[2]))
             q = self._joint_targets(S, self._q_target)
-            self.data.ctrl[self._act] = q + self._ff * (q - self._q_target) / self.dt_s
+            qp, ff, dt = self._q_target, self._ff, self.dt_s
+            self.data.ctrl[self._act] = [q[i] + ff[i] * (q[i] - qp[i]) / dt for i in range(6)]
             self._q_target = q
         for _ in range(self.substeps):
             self._mj.mj_step(self.model, self.data)
@@ -332,28 +352,38 @@ class SimRobot:
         self._mj.mj_objectVelocity(
             self.model, self.data, self._mj.mjtObj.mjOBJ_SITE, self._tcp, self._vel6, 1
         )
-        return np.concatenate((self._vel6[3:], self._vel6[:3]))
+        return self._vel6[_TWIST_ORDER]
 
     def _external(
-        self, f_adr: int, t_adr: int, site: int, mass: float, W: np.ndarray
+        self, f_adr: int, t_adr: int, site: int, body: int, mass: float, W: np.ndarray
     ) -> np.ndarray:
         d = self.data
         R = d.site_xmat[site].reshape(3, 3)
-        mg = mass * (R.T @ self._g)  # the subtree's weight in the site frame
-        body = self._tool if site == self._wrist_site else self._handle
-        c = R.T @ (d.subtree_com[body] - d.site_xpos[site])
+        mg = (R.T @ self._g).tolist()  # the subtree's weight in the site frame, times m below
+        mg = [mass * mg[0], mass * mg[1], mass * mg[2]]
+        c = (R.T @ (d.subtree_com[body] - d.site_xpos[site])).tolist()
+        f0, f1, f2 = d.sensordata[f_adr : f_adr + 3].tolist()
+        t0, t1, t2 = d.sensordata[t_adr : t_adr + 3].tolist()
         # The sensor reads what the parent exerts on the subtree: -(m g) - F_ext at rest.
-        # (cross product by hand: np.cross costs ~15 µs, a tenth of the whole control step)
-        w = np.empty(6)
-        w[:3] = -d.sensordata[f_adr : f_adr + 3] - mg
-        w[3] = -d.sensordata[t_adr] - (c[1] * mg[2] - c[2] * mg[1])
-        w[4] = -d.sensordata[t_adr + 1] - (c[2] * mg[0] - c[0] * mg[2])
-        w[5] = -d.sensordata[t_adr + 2] - (c[0] * mg[1] - c[1] * mg[0])
+        # Plain floats, the cross product by hand (np.cross costs ~15 µs, a tenth of the whole
+        # control step); the same operations as numpy's, so the same bits.
+        w = np.array(
+            [
+                -f0 - mg[0],
+                -f1 - mg[1],
+                -f2 - mg[2],
+                -t0 - (c[1] * mg[2] - c[2] * mg[1]),
+                -t1 - (c[2] * mg[0] - c[0] * mg[2]),
+                -t2 - (c[0] * mg[1] - c[1] * mg[0]),
+            ]
+        )
         return W @ w
 
     def wrist_wrench(self) -> np.ndarray:
         """External wrench on the tool (contact + human) ``(6,)``, TCP frame, about the TCP."""
-        w = self._external(self._wf, self._wt, self._wrist_site, self._m_wrist, self._W_tcp_wrist)
+        w = self._external(
+            self._wf, self._wt, self._wrist_site, self._tool, self._m_wrist, self._W_tcp_wrist
+        )
         return w if self.faults is None else self._faulty(w)
 
     def _faulty(self, w: np.ndarray) -> np.ndarray:
@@ -379,7 +409,7 @@ class SimRobot:
     def handle_wrench(self) -> np.ndarray:
         """The human's wrench alone ``(6,)``, TCP frame, about the TCP (the handle sensor)."""
         return self._external(
-            self._hf, self._ht, self._handle_site, self._m_handle, self._W_tcp_handle
+            self._hf, self._ht, self._handle_site, self._handle, self._m_handle, self._W_tcp_handle
         )
 
     def applied_human_wrench(self) -> np.ndarray:
@@ -388,8 +418,14 @@ class SimRobot:
         d = self.data
         R = d.site_xmat[self._tcp].reshape(3, 3)
         f, tau = self._human_world[:3], self._human_world[3:]
-        r = d.xipos[self._handle] - d.site_xpos[self._tcp]
-        return np.concatenate((R.T @ f, R.T @ (tau + np.cross(r, f))))
+        r = (d.xipos[self._handle] - d.site_xpos[self._tcp]).tolist()
+        fx, fy, fz = f.tolist()
+        # (cross product by hand, as in _external: np.cross is ~15 µs)
+        rxf = np.array([r[1] * fz - r[2] * fy, r[2] * fx - r[0] * fz, r[0] * fy - r[1] * fx])
+        out = np.empty(6)
+        out[:3] = R.T @ f
+        out[3:] = R.T @ (tau + rxf)
+        return out
 
     def contact_wrench(self) -> np.ndarray:
         """Contact wrench = wrist - handle ``(6,)``, TCP frame: the residual's force input."""
