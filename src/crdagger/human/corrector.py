@@ -87,11 +87,24 @@ class HumanConfig:
     def __post_init__(self):
         if not (0 <= self.reaction_min_s <= self.reaction_max_s):
             raise ValueError("need 0 <= reaction_min_s <= reaction_max_s")
-        for k in ("stiffness_n_per_m", "stiffness_nm_per_rad", "max_force_n", "max_torque_nm", "bandwidth_hz", "max_correction_s"):
+        for k in (
+            "stiffness_n_per_m",
+            "stiffness_nm_per_rad",
+            "max_force_n",
+            "max_torque_nm",
+            "bandwidth_hz",
+            "max_correction_s",
+        ):
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be > 0, got {v}")
-        for k in ("noise_force_n", "release_hold_s", "integral_gain_per_s", "damping_n_s_per_m", "damping_nm_s_per_rad"):
+        for k in (
+            "noise_force_n",
+            "release_hold_s",
+            "integral_gain_per_s",
+            "damping_n_s_per_m",
+            "damping_nm_s_per_rad",
+        ):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{k} must be >= 0, got {v}")
@@ -104,7 +117,9 @@ class SimulatedHuman:
     decomposition strategy) and still corrects only where the cue asks for it.
     """
 
-    def __init__(self, cue: Cue, config: HumanConfig | None = None, mode: Mode = "delta", seed: int = 0):
+    def __init__(
+        self, cue: Cue, config: HumanConfig | None = None, mode: Mode = "delta", seed: int = 0
+    ):
         if mode not in MODES:
             raise ValueError(f"unknown human mode {mode!r}; choose one of {', '.join(MODES)}")
         self.cue = cue
@@ -119,6 +134,7 @@ class SimulatedHuman:
         self._pressed_at: float | None = None
         self._fixed_since: float | None = None
         self._push = np.zeros(6)
+        self._push_zero = True  # _push is exactly +0.0 everywhere (the idle fast path)
         self._integral = np.zeros(6)
         self._T_ref = None
         self.corrections: list[dict] = []
@@ -135,9 +151,15 @@ class SimulatedHuman:
 
     def act(self, t_s: float, physics) -> tuple[np.ndarray, bool]:
         c = self.config
-        T_meas = physics.robot.tcp_pose()
-        T_ref = self._T_ref if self._T_ref is not None else T_meas
+        robot = physics.robot
+        T_ref = self._T_ref if self._T_ref is not None else robot.tcp_pose()
         intent = self.cue(t_s, physics, T_ref)
+        if self._pressed_at is None and self._push_zero and (intent is None or intent.fixed):
+            # Idle, and nothing left of an earlier push: what the general path below computes
+            # (no draw, a zero push), without its per-tick arithmetic on zeros.
+            self._noticed_at = None
+            return np.zeros(6), self.mode == "whole-episode"
+        T_meas = robot.tcp_pose()
         target = np.zeros(6)
         if self._pressed_at is None:
             if intent is not None and not intent.fixed:
@@ -148,7 +170,9 @@ class SimulatedHuman:
                     self._pressed_at = t_s
                     self._fixed_since = None
                     self._integral[:] = 0.0
-                    self.corrections.append({"start_s": t_s, "reason": intent.reason, "end_s": None})
+                    self.corrections.append(
+                        {"start_s": t_s, "reason": intent.reason, "end_s": None}
+                    )
             else:
                 self._noticed_at = None
         if self._pressed_at is not None:
@@ -159,7 +183,9 @@ class SimulatedHuman:
                 self._fixed_since = t_s if self._fixed_since is None else self._fixed_since
             else:
                 self._fixed_since = None
-            if (done and t_s - self._fixed_since >= c.release_hold_s) or t_s - self._pressed_at > c.max_correction_s:
+            if (
+                done and t_s - self._fixed_since >= c.release_hold_s
+            ) or t_s - self._pressed_at > c.max_correction_s:
                 self.corrections[-1]["end_s"] = t_s
                 self._pressed_at = None
                 self._noticed_at = None
@@ -171,8 +197,10 @@ class SimulatedHuman:
             target = self._cap(target)
         a = 1.0 - math.exp(-2 * math.pi * c.bandwidth_hz * physics.robot.dt_s)
         self._push += a * (target - self._push)
+        self._push_zero = False
         if self._pressed_at is None and float(self._push @ self._push) < 1e-4:
             self._push[:] = 0.0
+            self._push_zero = True
         out = self._push.copy()
         if self._pressed_at is not None:
             tw = physics.robot.tcp_twist()  # TCP frame -> world
@@ -189,7 +217,9 @@ class SimulatedHuman:
         if intent.T_target is not None:
             e = np.empty(6)
             e[:3] = c.stiffness_n_per_m * (intent.T_target[:3, 3] - T_meas[:3, 3])
-            e[3:] = c.stiffness_nm_per_rad * (T_meas[:3, :3] @ log_so3(T_meas[:3, :3].T @ intent.T_target[:3, :3]))
+            e[3:] = c.stiffness_nm_per_rad * (
+                T_meas[:3, :3] @ log_so3(T_meas[:3, :3].T @ intent.T_target[:3, :3])
+            )
             w += e + self._integral
             # Anti-windup: stop integrating once the push is at its cap.
             if float(np.linalg.norm(w[:3])) < c.max_force_n:

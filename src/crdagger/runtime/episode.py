@@ -242,11 +242,10 @@ def run_episode(
         human.reset(physics)
     history = task.new_history()
 
-    # Preallocated streams (rotations as flattened matrices until the end).
-    t_arr = np.empty(n_max)
+    # Preallocated streams, one row assignment per stream and tick: poses as matrices
+    # (converted to pose7 once at the end), times from the tick index at the end.
     p_meas, R_meas = np.empty((n_max, 3)), np.empty((n_max, 9))
-    p_cmd, R_cmd = np.empty((n_max, 3)), np.empty((n_max, 9))
-    p_ref, R_ref = np.empty((n_max, 3)), np.empty((n_max, 9))
+    T_cmd_rec, T_ref_rec = np.empty((n_max, 4, 4)), np.empty((n_max, 4, 4))
     twist = np.empty((n_max, 6))
     w_wrist, w_contact, w_human = np.empty((n_max, 6)), np.empty((n_max, 6)), np.zeros((n_max, 6))
     n_obs_max = n_max // obs_every + 1
@@ -291,7 +290,6 @@ def run_episode(
         w = robot.wrist_wrench()
         T_cmd = ctrl.step(T_ref, w, w_ref if w_ref is not None else zero6)
         # Record the state the policy saw with what it asked for and what was commanded.
-        t_arr[k] = t
         p_meas[k] = data.site_xpos[tcp]
         R_meas[k] = data.site_xmat[tcp]
         twist[k] = robot.tcp_twist()
@@ -299,12 +297,8 @@ def run_episode(
         if human is not None:
             w_human[k] = robot.applied_human_wrench()  # ground truth, never a policy input
             w_contact[k] = w - robot.handle_wrench()  # what the two sensors give
-        else:
-            w_contact[k] = w  # nobody on the handle: contact is the whole external wrench
-        p_ref[k] = T_ref[:3, 3]
-        R_ref[k] = T_ref[:3, :3].ravel()
-        p_cmd[k] = T_cmd[:3, 3]
-        R_cmd[k] = T_cmd[:3, :3].ravel()
+        T_ref_rec[k] = T_ref
+        T_cmd_rec[k] = T_cmd
         robot.command(T_cmd)
         robot.step()
         n = k + 1
@@ -323,24 +317,23 @@ def run_episode(
     stages = task.stage_results(physics, history)
     ok = task.success(stages)
 
-    def pose7(p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        T = np.zeros((n, 4, 4))
-        T[:, :3, :3] = R[:n].reshape(n, 3, 3)
-        T[:, :3, 3] = p[:n]
-        T[:, 3, 3] = 1.0
-        return geometry.matrix_to_pose7(T)
-
+    T_meas = np.zeros((n, 4, 4))
+    T_meas[:, :3, :3] = R_meas[:n].reshape(n, 3, 3)
+    T_meas[:, :3, 3] = p_meas[:n]
+    T_meas[:, 3, 3] = 1.0
+    t_arr = np.arange(n) * dt  # = k * dt of the loop, bit for bit
     streams: dict[str, dict[str, np.ndarray]] = {
         "robot": {
-            "t": t_arr[:n].copy(),
-            "pose_meas": pose7(p_meas, R_meas),
+            "t": t_arr,
+            "pose_meas": geometry.matrix_to_pose7(T_meas),
             "twist_meas": twist[:n].copy(),
-            "pose_cmd": pose7(p_cmd, R_cmd),
-            "pose_ref": pose7(p_ref, R_ref),
+            "pose_cmd": geometry.matrix_to_pose7(T_cmd_rec[:n]),
+            "pose_ref": geometry.matrix_to_pose7(T_ref_rec[:n]),
             "wrench_wrist": w_wrist[:n].copy(),
-            "wrench_contact": w_contact[:n].copy(),
+            # Nobody on the handle: the contact is the whole external wrench.
+            "wrench_contact": (w_contact if human is not None else w_wrist)[:n].copy(),
         },
-        "human_wrench": {"t": t_arr[:n].copy(), "wrench": w_human[:n].copy()},
+        "human_wrench": {"t": t_arr.copy(), "wrench": w_human[:n].copy()},
         "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
         "buttons": {"t": np.asarray(btn_t, dtype=float), "state": np.asarray(btn_s, dtype=np.int8)},
     }

@@ -289,7 +289,7 @@ class SimRobot:
         ``about_world`` (default: the handle's centre of mass). It stays applied until changed.
         ``about_world = robot.tcp_pose()[:3, 3]`` applies a pure wrench at the TCP."""
         w = np.array(wrench_world, dtype=float)
-        if w.shape != (6,) or not np.all(np.isfinite(w)):
+        if w.shape != (6,) or not np.isfinite(w).all():
             raise ValueError(f"human wrench must be 6 finite values, got {wrench_world!r}")
         if about_world is not None:
             # xfrc_applied acts at the body's centre of mass: move the torque there.
