@@ -11,6 +11,8 @@ import numpy as np
 from crdagger import geometry
 from crdagger.control.so3 import exp_so3, log_so3
 
+_EYE4 = np.eye(4)
+
 
 class TimedPoseBuffer:
     """Poses ``T_world_tool`` ``(4, 4)`` at strictly increasing times [s].
@@ -75,9 +77,11 @@ class TimedPoseBuffer:
         t0, t1 = self._t[k - 1], self._t[k]
         s = (t - t0) / (t1 - t0)
         T0, T1 = self._T[k - 1], self._T[k]
-        out = np.eye(4)
-        out[:3, 3] = (1.0 - s) * T0[:3, 3] + s * T1[:3, 3]
-        out[:3, :3] = T0[:3, :3] @ exp_so3(s * log_so3(T0[:3, :3].T @ T1[:3, :3]))
+        out = _EYE4.copy()  # read every control tick: plain floats where numpy is overhead
+        p0, p1, r = T0[:3, 3].tolist(), T1[:3, 3].tolist(), 1.0 - s
+        out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
+        w = log_so3(T0[:3, :3].T @ T1[:3, :3]).tolist()
+        out[:3, :3] = T0[:3, :3] @ exp_so3((s * w[0], s * w[1], s * w[2]))
         return out
 
 

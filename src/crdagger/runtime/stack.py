@@ -166,7 +166,8 @@ class PolicyStack(Policy):
             if a == 0.0 or i0 == i1
             else _blend(self._res_delta[i0], self._res_delta[i1], a)
         )
-        self._w_ref[:] = (1 - a) * self._res_wrench[i0] + a * self._res_wrench[i1]
+        w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
+        self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
         return T_base @ D, self._w_ref
 
     def _query(self, t_s: float, T_base: np.ndarray) -> None:
