@@ -60,7 +60,9 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         return
     rate = f"{info['success_rate']:.0%}" if info["success_rate"] is not None else "-"
     console.print(
-        styled(str(info["path"]), "bold", f"  task {info['task']}  schema v{info['schema_version']}")
+        styled(
+            str(info["path"]), "bold", f"  task {info['task']}  schema v{info['schema_version']}"
+        )
         + f"  {info['episodes']} episodes ({info['duration_s_total']:.1f} s)  success {rate}"
         f"  {_human_bytes(info['bytes'])} on disk"
     )
@@ -204,32 +206,67 @@ def plot_cmd(
 @app.command("export")
 def export_cmd(
     store: StoreArg,
-    out: Annotated[Path, typer.Option("--out", help="Output zarr (must not exist).")],
+    out: Annotated[
+        Path, typer.Option("--out", help="Output zarr or LeRobot directory (must not exist).")
+    ],
     format: Annotated[
-        str, typer.Option("--format", help="Output layout: diffusion-policy.")
+        str,
+        typer.Option(
+            "--format",
+            help="diffusion-policy (ReplayBuffer zarr) or lerobot (LeRobotDataset v3 parquet).",
+        ),
     ] = "diffusion-policy",
     rate_hz: Annotated[
-        float, typer.Option(help="Output rate [Hz] (sample-and-hold of the robot stream).")
+        float, typer.Option(help="Output rate [Hz] (a whole number for lerobot, its fps).")
     ] = 10.0,
     pose_repr: Annotated[
         str,
         typer.Option(help="Pose columns: pose9 (pos + 6-D rotation) or pose7 (pos + quaternion)."),
     ] = "pose9",
-    zarr_format: Annotated[int, typer.Option(help="2 (Diffusion Policy pins zarr 2) or 3.")] = 2,
+    zarr_format: Annotated[
+        int,
+        typer.Option(
+            help="diffusion-policy: 2 (default) or 3. Format 3 cannot be read by zarr 2, so "
+            "not by the Diffusion Policy codebase, which pins zarr 2."
+        ),
+    ] = 2,
+    include: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="labels: add the decomposition labels (delta_pose9, label_wrench, correction "
+            "mask and onsets), human_wrench and the residual stream (needs `crdagger decompose`)."
+        ),
+    ] = None,
+    wrench_agg: Annotated[
+        str,
+        typer.Option(
+            help="Wrenches per output step: mean (of the 500 Hz samples in the step) or last "
+            "(point sample)."
+        ),
+    ] = "mean",
     success_only: Annotated[
         bool, typer.Option("--success-only", help="Only successful episodes.")
     ] = False,
     mode: Annotated[
         list[str] | None, typer.Option(help="Only these correction modes (repeatable).")
     ] = None,
+    no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Json = False,
 ) -> None:
-    """Write the Diffusion Policy ReplayBuffer layout (data/<key>, meta/episode_ends)."""
-    from crdagger.data.errors import StoreError
-    from crdagger.data.export import ExportConfig, export_diffusion_policy
+    """Export for other codebases: Diffusion Policy's ReplayBuffer (data/<key>, meta/episode_ends)
+    or a LeRobotDataset v3 (meta/info.json, stats, tasks and episodes tables, data parquet).
 
-    if format != "diffusion-policy":
-        fail(f"unknown --format {format!r}; supported: diffusion-policy")
+    The MLflow run (step export) records the store as a dataset input and the export as its
+    output.
+    """
+    from crdagger.data.errors import StoreError
+    from crdagger.data.export import FORMATS, ExportConfig, export, export_digest
+    from crdagger.data.store import EpisodeStore
+    from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import open_step, read_stores, wrote_store
+
+    if format not in FORMATS:
+        fail(f"unknown --format {format!r}; supported: {', '.join(FORMATS)}")
     try:
         cfg = ExportConfig(
             rate_hz=rate_hz,
@@ -237,12 +274,28 @@ def export_cmd(
             zarr_format=zarr_format,  # type: ignore[arg-type]
             success_only=success_only,
             modes=tuple(mode) if mode else None,
+            include=tuple(include or ()),
+            wrench_agg=wrench_agg,  # type: ignore[arg-type]
         )
-        report = export_diffusion_policy(store, out, cfg)
+        task = EpisodeStore.open(store).task
     except (StoreError, ValueError) as e:
         fail(str(e))
-    except OSError as e:
-        fail(f"cannot write {e.filename or out}: {e.strerror or e}")
+    params = {"store": str(store), "format": format, "out": str(out), **cfg.__dict__}
+    with open_step(
+        get_tracker(no_track=no_track),
+        "export",
+        task,
+        name=f"export-{format}-{task}",
+        params=params,
+    ) as run:
+        try:
+            report = export(store, out, format, cfg)
+        except (StoreError, ValueError) as e:
+            fail(str(e))
+        except OSError as e:
+            fail(f"cannot write {e.filename or out}: {e.strerror or e}")
+        read_stores(run, [store])
+        wrote_store(run, out, digest=export_digest(out))
     if json:
         print_json(report.to_json())
         return
@@ -250,5 +303,5 @@ def export_cmd(
         console.print(styled("note:", "yellow", f" {note}"))
     keys = ", ".join(f"{k} {tuple(v)}" for k, v in report.keys.items())
     console.print(
-        f"wrote {report.out}: {len(report.episodes)} episodes, {report.steps} steps; {keys}"
+        f"wrote {report.out} ({format}): {len(report.episodes)} episodes, {report.steps} steps; {keys}"
     )

@@ -129,6 +129,7 @@ def test_export(make_store, tmp_path):
                 "--out",
                 str(out),
                 "--json",
+                "--no-track",
             ],
         )
     )
@@ -136,13 +137,13 @@ def test_export(make_store, tmp_path):
     _bad(
         runner.invoke(
             data_cli.app,
-            ["export", str(store.path), "--format", "lerobot", "--out", str(tmp_path / "y")],
+            ["export", str(store.path), "--format", "rlds", "--out", str(tmp_path / "y")],
         ),
         2,
         "unknown --format",
     )
     _bad(
-        runner.invoke(data_cli.app, ["export", str(store.path), "--out", str(out)]),
+        runner.invoke(data_cli.app, ["export", str(store.path), "--out", str(out), "--no-track"]),
         2,
         "already exists",
     )

@@ -8,7 +8,7 @@ import zarr
 
 from crdagger import geometry
 from crdagger.data.errors import StoreError
-from crdagger.data.export import ExportConfig, export_diffusion_policy, resample_indices
+from crdagger.data.export import ExportConfig, export_diffusion_policy, step_grid
 from crdagger.data.synthetic import synthetic_episode
 
 
@@ -67,8 +67,10 @@ def test_export_options_and_refusals(make_store, tmp_path):
     assert not list(tmp_path.glob(".*exporting*"))
 
 
-def test_resample_indices_sample_and_hold():
+def test_step_grid_sample_and_hold_and_windows():
     t = np.array([0.0, 0.04, 0.09, 0.1, 0.25])
-    grid, idx = resample_indices(t, 10.0)
-    np.testing.assert_allclose(grid, [0.0, 0.1, 0.2])
-    assert idx.tolist() == [0, 3, 3]
+    grid, last, first = step_grid(t, 10.0)
+    # 0.25 s is past the last whole step: a final partial step at 0.3 s holds it.
+    np.testing.assert_allclose(grid, [0.0, 0.1, 0.2, 0.3])
+    assert last.tolist() == [0, 3, 3, 4]
+    assert first.tolist() == [0, 1, 4, 4]  # window (0.1, 0.2] is empty

@@ -21,7 +21,7 @@ Metric vocabulary: ``<phase>.<quantity>``; rates are shares in [0, 1]
     ``report.<key path>``       every number of a report's summary (``report.tasks.<task>...``)
 
 Tags (names in :mod:`crdagger.tracking.tags`): ``crdagger.step`` is the kind of step —
-collect | decompose | train | eval | report | dagger | ablate | pipeline — and ``crdagger.task``
+collect | decompose | train | eval | report | dagger | ablate | pipeline | export — and ``crdagger.task``
 the task (also the experiment). What the step is within a pipeline or a study is its run name
 (``eval-base-gear-insert``, ``post-onset-s0``) and its study tags.
 
@@ -70,7 +70,17 @@ from typing import Any
 from crdagger.tracking import tags as T
 from crdagger.tracking.base import DatasetContext, ParentLike, RunHandle, Tracker
 
-STEPS = ("collect", "decompose", "train", "eval", "report", "dagger", "ablate", "pipeline")
+STEPS = (
+    "collect",
+    "decompose",
+    "train",
+    "eval",
+    "report",
+    "dagger",
+    "ablate",
+    "pipeline",
+    "export",
+)
 PHASES = ("collect", "labels", "train", "eval", "report")
 SCRIPTED_POLICIES = ("expert", "degraded-expert")
 """Policy names that are code, not checkpoints: no model lineage to record."""
@@ -165,9 +175,10 @@ def read_stores(
 # ------------------------------------------------------------------------------ what a step made
 
 
-def wrote_store(run: RunHandle, path: str | Path) -> None:
-    """The store a step wrote: ``crdagger.output.dataset`` and a dataset input, context output."""
-    digest = store_digest(path)
+def wrote_store(run: RunHandle, path: str | Path, digest: str | None = None) -> None:
+    """The store a step wrote: ``crdagger.output.dataset`` and a dataset input, context output.
+    ``digest``: its identity where it is not an episode store (an export's file digest)."""
+    digest = digest or store_digest(path)
     run.log_output("dataset", path, digest=digest)
     run.log_dataset(path, digest, Path(path).name, context="output")
 
