@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from crdagger.runtime import run_episode
+from crdagger.sim.tasks import Policy
 from crdagger.sim.tasks.belt_assembly import (
     BOARD_POSITIONS,
     GRASP_ANGLES_DEG,
@@ -125,3 +126,51 @@ def test_physics_sanity_over_an_expert_run(task):
             worst = max(worst, abs(task.stretch(ph)))
     assert worst < MAX_STRETCH
     assert int(sum(w.number for w in ph.data.warning)) == 0
+
+
+class _Corrupting(Policy):
+    """Runs the expert and, from ``at_s`` on, writes NaN into one belt vertex (a state gone
+    unstable, as a too-stiff belt or a tunnelled contact would leave it)."""
+
+    def __init__(self, inner, task, at_s):
+        self.inner, self.task, self.at_s = inner, task, at_s
+
+    def reset(self, physics):
+        self.inner.reset(physics)
+
+    @property
+    def done(self):
+        return self.inner.done
+
+    def act(self, t_s, physics, obs):
+        if t_s >= self.at_s:
+            q = physics.ids["belt_qpos"][3]
+            physics.data.qpos[q] = np.nan
+        return self.inner.act(t_s, physics, obs)
+
+
+def test_a_belt_state_gone_non_finite_ends_the_episode_flagged_and_keeps_earlier_ones(tmp_path):
+    from crdagger import workspace
+    from crdagger.data.store import EpisodeStore
+    from crdagger.runtime import RuntimeConfig
+
+    task = BeltAssemblyTask(n_vertices=12)
+    case = task.test_case(0)
+    cfg = RuntimeConfig(duration_s=0.6)
+    clean = run_episode(task, case, task.expert(case, np.random.default_rng(0)), 0, config=cfg)
+    assert clean.meta["fault"] is None
+    bad = run_episode(
+        task,
+        case,
+        _Corrupting(task.expert(case, np.random.default_rng(0)), task, 0.2),
+        1,
+        config=cfg,
+    )
+    assert "non-finite" in bad.meta["fault"]
+    assert bad.meta["sim_time_s"] < 0.3 and not bad.meta["success"]
+    with workspace.store_session(tmp_path / "s.zarr", task.name) as w:
+        w.append(clean.to_episode())
+        w.append(bad.to_episode())
+    store = EpisodeStore.open(tmp_path / "s.zarr")
+    assert len(store) == 2 and store.meta(0).fault is None
+    assert "non-finite" in store.meta(1).fault

@@ -258,6 +258,9 @@ def run_episode(
     data, model = physics.data, physics.model
     tcp = physics.robot._tcp
     max_pen = 0.0
+    unstable: str | None = None
+    W = mujoco.mjtWarning
+    bad_state = (int(W.mjWARN_BADQPOS), int(W.mjWARN_BADQVEL), int(W.mjWARN_BADQACC))
     obs = task.observe(physics, rng)
     k_obs = 0
     done_at: int | None = None
@@ -303,6 +306,11 @@ def run_episode(
         robot.step()
         n = k + 1
         if k % stage_every == 0:
+            # A state gone non-finite (MuJoCo warns and silently resets it to qpos0) ends the
+            # episode, flagged: what follows is not the task's physics.
+            if any(data.warning[i].number for i in bad_state) or not np.isfinite(data.qpos).all():
+                unstable = f"physics unstable: non-finite state at t={t:.3f} s, episode ended"
+                break
             task.update_history(physics, history)
             if cfg.check_health and data.ncon:
                 # Vectorised over contacts; at the stage rate, a penetration bound needs no more.
@@ -353,7 +361,7 @@ def run_episode(
         "success": ok,
         "wall_time_s": time.perf_counter() - wall0,
         "sim_time_s": n * dt,
-        "fault": ctrl.fault,
+        "fault": unstable or ctrl.fault,
         "health": {
             "max_penetration_m": float(max_pen),
             "warnings": warnings,
