@@ -14,7 +14,12 @@ from typer.testing import CliRunner
 from crdagger.cli import data as data_cli
 from crdagger.data.decompose import DecomposeConfig, decompose_store
 from crdagger.data.errors import MissingLabelsError
-from crdagger.data.export import ExportConfig, export_diffusion_policy, export_lerobot
+from crdagger.data.export import (
+    ExportConfig,
+    export_diffusion_policy,
+    export_digest,
+    export_lerobot,
+)
 from crdagger.data.store import EpisodeStore
 from crdagger.data.synthetic import synthetic_episode
 
@@ -230,3 +235,33 @@ def test_lerobot_opens_in_lerobot_dataset(make_store, tmp_path, monkeypatch):
         np.testing.assert_allclose(f["delta_pose9"].numpy(), dp["delta_pose9"][k], atol=1e-6)
         assert bool(f["intervention"]) == bool(dp["correction"][k])
         assert f["task"] == "synthetic" and int(f["episode_index"]) == k // 21
+
+
+def test_export_run_records_the_store_as_input_and_the_export_as_output(
+    make_store, tmp_path, monkeypatch
+):
+    from crdagger.tracking import MlflowTracker
+    from crdagger.tracking import tags as T
+    from crdagger.tracking.step import store_digest
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("CRDAGGER_NO_TRACK", raising=False)
+    (tmp_path / "home" / "data").mkdir(parents=True)
+    store = make_store(2)
+    out = tmp_path / "lr"
+    res = runner.invoke(data_cli.app, ["export", str(store.path), "--format", "lerobot",
+                                       "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    (run,) = MlflowTracker().find_runs("synthetic", f"tags.`{T.STEP}` = 'export'")
+    inputs = {
+        {t.key: t.value for t in di.tags}[T.DATASET_CONTEXT]: (di.dataset.name, di.dataset.digest)
+        for di in run.inputs.dataset_inputs
+    }
+    digest = export_digest(out)
+    assert inputs == {
+        "training": ("s.zarr", store_digest(store.path)[:36]),
+        "output": ("lr", digest[:36]),
+    }
+    assert run.data.tags[T.OUTPUT_DATASET] == str(out.resolve())
+    assert run.data.tags[T.OUTPUT_DATASET_DIGEST] == digest
+    assert run.data.params["format"] == "lerobot"
