@@ -302,6 +302,5 @@ def export_cmd(
     for note in report.notes:
         console.print(styled("note:", "yellow", f" {note}"))
     keys = ", ".join(f"{k} {tuple(v)}" for k, v in report.keys.items())
-    console.print(
-        f"wrote {report.out} ({format}): {len(report.episodes)} episodes, {report.steps} steps; {keys}"
-    )
+    n = len(report.episodes)
+    console.print(f"wrote {report.out} ({format}): {n} episodes, {report.steps} steps; {keys}")

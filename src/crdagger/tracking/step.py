@@ -21,8 +21,8 @@ Metric vocabulary: ``<phase>.<quantity>``; rates are shares in [0, 1]
     ``report.<key path>``       every number of a report's summary (``report.tasks.<task>...``)
 
 Tags (names in :mod:`crdagger.tracking.tags`): ``crdagger.step`` is the kind of step —
-collect | decompose | train | eval | report | dagger | ablate | pipeline | export — and ``crdagger.task``
-the task (also the experiment). What the step is within a pipeline or a study is its run name
+collect | decompose | train | eval | report | dagger | ablate | pipeline | export — and
+``crdagger.task`` the task (also the experiment). What the step is within a pipeline or a study is its run name
 (``eval-base-gear-insert``, ``post-onset-s0``) and its study tags.
 
 Lineage: stores a step reads are MLflow dataset inputs (:func:`read_stores`, context training |
