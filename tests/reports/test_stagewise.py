@@ -32,6 +32,16 @@ def test_wilson_ci_matches_scipy_and_the_closed_form(k, n):
     assert wilson_ci(k, n, 0.8)[1] - wilson_ci(k, n, 0.8)[0] < hi - lo or k in (0, n)
 
 
+def test_wilson_ci_always_holds_the_rate():
+    # k = 0 of 10 gave a lower bound of 2.8e-17 > 0 = p: a negative error bar, and the
+    # README's `crdagger pipeline --quick` died in its report step.
+    for n in range(1, 60):
+        for k in range(n + 1):
+            lo, hi = wilson_ci(k, n)
+            assert lo <= k / n <= hi, (k, n, lo, hi)
+        assert wilson_ci(0, n)[0] == 0.0 and wilson_ci(n, n)[1] == 1.0
+
+
 def test_wilson_ci_of_nothing_is_nan():
     assert all(math.isnan(x) for x in wilson_ci(0, 0))
 

@@ -46,7 +46,9 @@ def wilson_ci(successes: int, n: int, confidence: float = 0.95) -> tuple[float, 
     p, zz = successes / n, z * z / n
     centre = (p + zz / 2) / (1 + zz)
     half = z / (1 + zz) * math.sqrt(p * (1 - p) / n + zz / (4 * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # The interval holds p by construction; clamp so that rounding cannot put p outside it
+    # (at k = 0 the lower bound came out 2.8e-17, and matplotlib refused the negative error bar).
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))
 
 
 def method_label(meta: EpisodeMeta, store_path: str | os.PathLike[str]) -> str:
