@@ -5,6 +5,7 @@ from textutil import plain
 from typer.testing import CliRunner
 
 from crdagger.cli.main import app
+from crdagger.sim.tasks import TASKS
 
 runner = CliRunner()
 
@@ -13,15 +14,20 @@ def test_tasks_list_json():
     r = runner.invoke(app, ["tasks", "list", "--json"])
     assert r.exit_code == 0, r.output
     rows = {d["name"]: d for d in json.loads(r.stdout)}
-    assert set(rows) == {"gear-insert", "book-flip"}
+    assert set(rows) == set(TASKS)
     assert rows["book-flip"]["stages"] == ["inserted_under", "rotated_up", "standing"]
     assert rows["gear-insert"]["test_cases"] == 20
+    assert rows["belt-assembly"]["test_cases"] == 32 and len(rows["belt-assembly"]["stages"]) == 4
 
 
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["tasks", "show", "peg", "--out", "{tmp}/a.png"], "valid tasks: gear-insert, book-flip"),
+        (["tasks", "show", "peg", "--out", "{tmp}/a.png"], "valid tasks: " + ", ".join(TASKS)),
+        (
+            ["tasks", "show", "belt-assembly", "--case", "32", "--out", "{tmp}/a.png"],
+            "valid: 0..31",
+        ),
         (["tasks", "show", "book-flip", "--case", "20", "--out", "{tmp}/a.png"], "valid: 0..19"),
         (["tasks", "show", "book-flip", "--out", "{tmp}/missing/a.png"], "does not exist"),
         (["tasks", "show", "book-flip", "--out", "{tmp}/a.txt"], ".png"),
@@ -90,3 +96,12 @@ def test_show_collect_replay(tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert clip.stat().st_size > 1000
+
+
+def test_show_renders_a_belt_case(tmp_path):
+    png = tmp_path / "belt.png"
+    r = runner.invoke(app, ["tasks", "show", "belt-assembly", "--case", "31", "--out", str(png)])
+    if r.exit_code != 0 and "rendering failed" in r.output:
+        pytest.skip("no offscreen GL here")
+    assert r.exit_code == 0, r.output
+    assert png.stat().st_size > 1000

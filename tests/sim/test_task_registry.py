@@ -5,31 +5,41 @@ from crdagger.sim.tasks import TASKS, get_task, task_names
 
 
 def test_registry_names_and_unknown_task_lists_choices():
-    assert task_names() == ["gear-insert", "book-flip"]
-    with pytest.raises(KeyError, match="valid tasks: gear-insert, book-flip"):
+    assert task_names() == ["gear-insert", "book-flip", "belt-assembly"]
+    with pytest.raises(KeyError, match="valid tasks: gear-insert, book-flip, belt-assembly"):
         get_task("peg")
+
+
+# Each task's number of fixed test cases and stages (the paper's: 20 rollouts and 3 stages for
+# gear and book, 32 rollouts and 4 stages for the belt).
+SIZES = {"gear-insert": (20, 3), "book-flip": (20, 3), "belt-assembly": (32, 4)}
+
+
+def test_every_registered_task_has_its_sizes_here():
+    assert set(SIZES) == set(TASKS)
 
 
 @pytest.mark.parametrize("name", list(TASKS))
 def test_interface_is_complete(name):
     t = get_task(name)
-    assert t.description and t.why_position_only_fails and len(t.stages) == 3
+    assert t.description and t.why_position_only_fails and len(t.stages) == SIZES[name][1]
     assert t.obs_dim == sum(w for _, w in t.obs_fields)
     assert t.config.duration_s > 0
 
 
 @pytest.mark.parametrize("name", list(TASKS))
 def test_test_cases_are_fixed_and_fresh_ones_differ(name):
+    n = SIZES[name][0]
     a, b = get_task(name).test_cases(), get_task(name).test_cases()
-    assert len(a) == 20 and a == b
-    assert [c.index for c in a] == list(range(20))
+    assert len(a) == n and a == b
+    assert [c.index for c in a] == list(range(n))
     assert all(c.split == "test" for c in a)
     fresh = get_task(name).test_cases(case_seed=7)
-    assert len(fresh) == 20 and fresh != a
+    assert len(fresh) == n and fresh != a
     assert fresh == get_task(name).test_cases(case_seed=7)
     t = get_task(name)
-    with pytest.raises(IndexError, match="valid: 0..19"):
-        t.test_case(20)
+    with pytest.raises(IndexError, match=f"valid: 0..{n - 1}"):
+        t.test_case(n)
     # Metadata round trip: a case rebuilds from its JSON.
     assert t.case_from_json(a[3].to_json()) == a[3]
 

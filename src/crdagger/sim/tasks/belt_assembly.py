@@ -1,8 +1,8 @@
 """belt-assembly: thread a closed belt held by the gripper onto a small and a big pulley (paper
 §5.1, Fig. "Belt Assembly Task", part of the NIST board assembly challenge; 32 rollouts over 4
-board positions × 4 grasp locations). Issue 13, items 1-2 foundation: the scene, the cases,
-the stage predicates, the physics checks and the privileged expert work and are tested; the
-task is not registered yet (see "Not yet").
+board positions × 4 grasp locations). Issue 13, items 1-2: the scene, the cases, the stage
+predicates, the physics checks and the privileged expert work, are tested and registered
+(``crdagger tasks``, ``collect``); see "Not yet" for what is open.
 
 Scene and why (each choice made from the paper's description and physics, before any policy ran):
 
@@ -13,9 +13,9 @@ Scene and why (each choice made from the paper's description and physics, before
   its groove when pulled (stage 1 needs no lifting).
 - Big pulley: a solid base (radius 35 mm) up to 10 mm above the board whose top is the lower
   flange, groove radius 30 mm from 10 to 16 mm, top flange 16-18 mm (radius 35 mm). The groove
-  is the paper's "slot": the belt (4 mm thick) has 1 mm of play in the 6 mm groove, so a
-  fingertip more than ~3 mm too high lands the belt on the top flange and more than ~3 mm too
-  low presses it against the base — the "missed slotting" of the paper, both ways. (A first
+  is the paper's "slot": the belt (4 mm thick) has 1 mm of play in the 6 mm groove. The
+  design meant a fingertip ~3 mm off to miss it (on the top flange, or against the base);
+  MEASURED, this belt slots far outside that (see "Expert and stand-in"). (A first
   version stood the pulley on a thin post: the loop lying on the board slid under its lower
   flange and wrapped the post.)
 - The grooves are at different heights (centres 3 mm and 13 mm above the board): a belt pulled
@@ -41,8 +41,19 @@ Scene and why (each choice made from the paper's description and physics, before
   belt's pull). Release is physical: the fingers hold the belt by friction, so a pull along the
   finger axis (the belt pulling the tool down, the tool going up) above ``GRASP_HOLD_N``
   strips the belt from the fingers — any policy that pulls up releases it, none is told.
-  Checked at the stage rate (50 Hz) in :meth:`BeltAssemblyTask.update_history`, the only
-  per-tick hook a task has.
+  Only that direction releases: a belt pushed up slides toward the palm, which stops it, and a
+  pull along the belt would slide it through the fingers (not modelled: the grasped piece is
+  fixed). Checked at the stage rate (50 Hz) in :meth:`BeltAssemblyTask.update_history`, the
+  only per-tick hook a task has.
+- Why ``GRASP_HOLD_N`` = 6 N (chosen from the grasp's physics and the forces measured with an
+  unbreakable grasp, before any learned policy ran; was 4 N). The paper releases the belt by
+  pulling up, without opening the gripper, so the hold must lie between the largest pull of a
+  correct threading and the pull a seated belt resists. MEASURED (test cases 0, 11, 25, expert
+  and stand-in, hold = ∞): before the pull-up the belt pulls the fingers down by 0.1-3.2 N
+  (3.2 N: a belt snagging a flange rim on the way), during the 4 cm pull-up by 8.6-10.9 N
+  (bounded by the arm's 1000 N/m compliance). 6 N is the middle of that window (geometric
+  mean of 3.2 and 10.9) and a light pinch: two silicone pads on polyurethane (μ ≈ 0.5) at 6 N
+  grip. 4 N sat 0.8 N above a snag's pull, so a brush against a rim stripped the belt.
 - Orientation stiffness for this task: the authors' 25 N·m/rad (``ORIENTATION_STIFFNESS``);
   the runtime does not read per-task gains yet.
 
@@ -61,13 +72,47 @@ at the point facing the big pulley. A loop hanging from the fingers was the firs
 the connect grasp the belt has no bending stiffness (above), so it hangs straight down and
 cannot be lowered over a pulley — the start on the board is the physical alternative.
 
-Measured (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108):
+Expert and stand-in, measured (all 32 test cases, seed = case index; ``/tmp``-free:
+``run_episode(task, case, task.expert(case, rng(i), source, use_force), seed=i)``):
+
+- Privileged expert 32/32; position-only stand-in (``source="observed"``,
+  ``use_force=False``) 30/32. Both stand-in failures (cases 22, 29) reach ``tightened``, are
+  released in the pull-up and lie in both grooves, but a strand is still sliding into place
+  when the episode ends (0.26-0.89 m/s; at rest and seated 0.1 s later): at 6 N the release
+  comes later in the pull-up. Neither is a failure mode of the paper. (With 4 N and the same
+  plan: 32/32 and 32/32.)
+- The first version's stand-in failed 8/32, all by the belt stripped from the fingers at
+  stage 1 — an artefact of its plan, not of perception: (a) it added the *big* groove's
+  estimate (height bias σ 2.5 mm) to the pull along the board, so the belt was dragged into
+  the board or up under the small pulley's flange; (b) its lift from the board ran straight
+  to the slot at the slot's radius, inside the big pulley's flange, so the belt hanging below
+  the fingertip snagged the flange rim (the expert's one failure, case 25, and 3 stand-in
+  failures: the fingers pulled down past the hold at t ≈ 2.7 s). The plan now follows the
+  perception it would really have (pull: the small pulley's estimate and the tool's own
+  height; slot: the big groove's estimate) and enters the slot from the side (below).
+- Neither failure mode of the paper shows: the height bias does not reach the slot. Over the
+  32 cases the stand-in's fingertip during the orbit sat 3.7-6.6 mm above the true groove
+  centre for biases of -5.3..+5.1 mm (the expert's: 3.2 mm in every case): a 10 mm spread of
+  the estimate became 3 mm of fingertip height. A belt brought too low rests on the lower
+  flange's rim, which lifts the compliant (1000 N/m) fingertip; one too high is pulled down
+  into the groove by the strand from the lower small pulley, and with no bending stiffness
+  (above) the belt beyond the fingertip conforms to the groove wherever the fingertip is.
+  The paper's belt keeps its shape near the fingers, so there the fingertip's height is the
+  belt's. MEASURED tolerance (stand-in, cases 0 and 6, the big groove's height estimate
+  forced off by a fixed amount): +8 and +12 mm both succeed (fingertip 7.6-10.7 mm above
+  the groove centre, the belt still pulled into the groove); -8 mm succeeds on case 0 (the
+  base lifts the fingertip to +3 mm) and fails on case 6 (fingertip held at -3.6 mm: the belt
+  never wraps the small pulley); -12 mm fails both (case 0 slots, then the belt comes off
+  both pulleys). So the slot misses only ≥ ~8 mm too low, 3.2 σ of the 2.5 mm bias. Making the slot height-critical needs the held piece to bend stiffly (a
+  ``<pin>``-ned grasp, whose release is not a toggle), not a larger bias: open.
+
+Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108):
 the grasped belt held still runs ~3.9 k physics steps/s inside the 500 Hz robot loop; a whole
 expert episode (7.7 s simulated, 15.3 k physics steps) takes 2.2-6 s wall, ~3 s typical
 (~5 k physics steps/s with the admittance loop, 2.5× real time).
 
-Not yet (issue 13): the simulated human's belt cue, registration (``crdagger tasks``,
-``collect``), the per-task orientation stiffness in the runtime, items 3-5.
+Not yet (issue 13): the simulated human's belt cue, the per-task orientation stiffness in
+the runtime, a height-critical slot (above), items 3-5.
 """
 
 from __future__ import annotations
@@ -90,6 +135,7 @@ from crdagger.sim.tasks.base import (
     Task,
     TaskConfig,
     TaskPhysics,
+    TrainingDefaults,
 )
 
 # Geometry [m], relative to the board's top surface (z) and the small pulley's axis (x, y).
@@ -106,8 +152,9 @@ BELT_SLACK = 0.015
 BELT_VERTICES = 32
 BELT_MASS_KG = 0.006
 BELT_YOUNG_PA = 4.0e7
-GRASP_HOLD_N = 4.0
-"""Largest pull along the finger axis [N] the fin-ray fingers hold by friction."""
+GRASP_HOLD_N = 6.0
+"""Largest pull along the finger axis [N] the fin-ray fingers hold by friction (why 6 N: the
+module docstring, "Grasp")."""
 ORIENTATION_STIFFNESS = 25.0
 """The authors' orientation stiffness for this task [N·m/rad]."""
 SEATED_WRAP_RAD = math.radians(120.0)
@@ -241,6 +288,12 @@ class BeltAssemblyTask(Task):
         ("big_groove", 3),
     )
     case_type: ClassVar[type[Case]] = BeltCase
+    training: ClassVar[TrainingDefaults] = TrainingDefaults(
+        demos=150, base_epochs=100, base_lr=1e-3, corrections=50, residual_epochs=60
+    )
+    """NOT MEASURED on the belt yet: the generic defaults of :class:`TrainingDefaults`, written
+    out so that a measurement replaces them here (the paper's base used 405 demos; issue 13
+    item 5)."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.06, 0.0, 0.03),
         "distance": 0.35,
@@ -623,9 +676,12 @@ class BeltExpert(Policy):
     ``source="observed"``: the running mean of the camera estimates, whose per-episode bias
     stays):
 
-    1. pull the loop along the board toward the big pulley until it wraps the small pulley;
-    2. lift 2 cm above the big groove and move beside the big pulley's +y side;
-    3. move down to the groove height, 2 mm outside the groove bottom (the slot);
+    1. pull the loop along the board toward the big pulley until it wraps the small pulley
+       (planned on the small pulley's estimate, at the tool's own start height);
+    2. lift 2 cm above the big groove and move beside the big pulley's +y side, outside its
+       flanges (the plan's origin blends from the small pulley's estimate to the big one's);
+    3. move down to the groove height, still outside the flanges, then radially in to 2 mm
+       outside the groove bottom (the slot);
     4. orbit 180° around the big pulley (through its far side) at groove height, the tool
        yawing with the orbit, laying the belt into the groove;
     5. pull up 4 cm: the belt strips out of the fingers (``GRASP_HOLD_N``) and stays seated.
@@ -658,6 +714,7 @@ class BeltExpert(Policy):
         S = self.task.groove_centre(physics, "small")
         B = self.task.groove_centre(physics, "big")
         self._anchor = B.copy()  # planning frame origin: the (true) big groove centre
+        self._small = S.copy()
         T0 = physics.robot.tcp_pose()
         speed = float(rng.uniform(0.85, 1.2))
         rel = lambda p: np.asarray(p, dtype=float) - B  # noqa: E731
@@ -671,9 +728,17 @@ class BeltExpert(Policy):
             1.5 / speed,
             _script.lateral_bump(rng, 0.004, pull - T0[:3, 3]),
         )
-        traj.add(_script.pose([-0.01, r, 0.02]), 1.5 / speed)
-        traj.add(_script.pose([0.0, r, 0.0]), 1.0 / speed)
-        self._t_slot = traj.end_time - 0.3 / speed
+        self._t_pull = traj.end_time
+        # Into the slot from the side, as a hand threads a belt into a groove: down beside the
+        # pulley outside its flanges, then radially in at the (estimated) groove height. From
+        # above at the slot's radius the belt would land on the top flange at any height
+        # estimate, and the slot's height tolerance would never be tested.
+        r_out = BIG_RADIUS + FLANGE_OVERHANG + BELT_RADIUS + 0.003
+        traj.add(_script.pose([-0.01, r_out, 0.02]), 1.5 / speed)
+        self._t_above = traj.end_time
+        traj.add(_script.pose([0.0, r_out, 0.0]), 0.7 / speed)
+        self._t_slot = traj.end_time
+        traj.add(_script.pose([0.0, r, 0.0]), 0.6 / speed)
         n = 12
         t_orbit = float(rng.uniform(2.2, 2.8)) / speed
         for i in range(1, n + 1):
@@ -695,14 +760,24 @@ class BeltExpert(Policy):
     def act(
         self, t_s: float, physics: TaskPhysics, obs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
+        # The plan's origin is where the perception it relies on puts it: the pull along the
+        # board follows the small pulley's estimate in x, y and the tool's own start height
+        # (proprioception: the belt lies on the board in the fingers), everything from the
+        # slot on follows the big groove's estimate; the lift in between (in the air) blends
+        # the two, so a height bias acts where the real one does, at the big pulley's slot.
+        B = self._anchor
         if self.source == "observed":
             if obs is not self._last_obs:
                 self._last_obs = obs
                 self._sum += obs[9:15]
                 self._n += 1
-            origin = self._sum[3:6] / self._n
+            est = self._sum / self._n
+            small = B + np.array([est[0] - self._small[0], est[1] - self._small[1], 0.0])
+            big = est[3:6]
         else:
-            origin = self.task.groove_centre(physics, "big")
+            small = big = self.task.groove_centre(physics, "big")
+        w = min(1.0, max(0.0, (t_s - self._t_pull) / (self._t_above - self._t_pull)))
+        origin = small + w * (big - small)
         T = self._traj.at(t_s)
         out = self._T
         out[:3, :3] = T[:3, :3]
