@@ -109,18 +109,47 @@ def _finish(
     from rich.table import Table
 
     df = report.tables[_HEADLINE[report.name]]
-    table = Table(title=f"{task}: {report.name}")
-    for i, c in enumerate(df.columns):
-        # the first column names the row (an arm, a stage): wrap the numbers, never the name
-        numeric = pd.api.types.is_numeric_dtype(df[c])
-        table.add_column(str(c), justify="right" if numeric else "left", no_wrap=i == 0)
-    for row in df.itertuples(index=False):
-        table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
+    # Whole at 80 columns (the CSV next to it has every digit): numbers keep 3 digits, speeds
+    # are shown in mm/s, headers wrap between words (mean_post_m_s -> "mean post"), and a unit
+    # that every unit-carrying column shares goes to the title instead of each header.
+    heads = [_header(str(c)) for c in df.columns]
+    units = {u for _, u in heads if u}
+    shared = units.pop() if len(units) == 1 else None
+    title = f"{task}: {report.name}" + (f" [{shared}]" if shared else "")
+    scale = [1000.0 if str(c).endswith("_m_s") else 1.0 for c in df.columns]
+    rows = [
+        [f"{v * k:.3g}" if isinstance(v, float) else str(v) for v, k in zip(r, scale, strict=True)]
+        for r in df.itertuples(index=False)
+    ]
+    table = Table(title=title)
+    for i, (c, (name, unit)) in enumerate(zip(df.columns, heads, strict=True)):
+        head = name if shared or not unit else f"{name} [{unit}]"
+        # each column as wide as its longest cell or header *word*: a header wraps between
+        # words, nothing is cut (rich alone squeezed "episodes" to "episo…" at 80 columns)
+        table.add_column(
+            head,
+            justify="right" if pd.api.types.is_numeric_dtype(df[c]) else "left",
+            no_wrap=i == 0,  # the first column names the row (an arm, a stage)
+            width=max([*map(len, head.split()), *(len(r[i]) for r in rows)]),
+        )
+    for r in rows:
+        table.add_row(*r)
     console.print(table)
     for name, p in written.items():
         console.print(f"{name}: {p}")
     if run_id:
         console.print(f"logged as MLflow run {run_id}")
+
+
+_UNITS = {"_m_s": "mm/s", "_mm": "mm", "_m": "m", "_n": "N", "_s": "s"}
+
+
+def _header(column: str) -> tuple[str, str]:
+    """A column name as (words, unit): ``mean_post_m_s`` -> ("mean post", "mm/s")."""
+    for suffix, unit in _UNITS.items():
+        if column.endswith(suffix):
+            return column.removesuffix(suffix).replace("_", " "), unit
+    return column.replace("_", " "), ""
 
 
 def _log(report: Report, task: str, out_dir: Path, no_track: bool, params: dict) -> str | None:

@@ -247,3 +247,25 @@ def test_stagewise_table_tells_the_arms_apart_at_80_columns(workspace):
     assert [r[0] for r in rows] == ["base", "", "", "base + compliant residual", "", ""]
     assert [r[1] for r in rows] == [*stages, *stages]  # one line each: no cell wrapped
     assert [r[2] for r in rows] == ["0/2 = 0%"] * 3 + ["3/3 = 100%"] * 3
+
+
+@pytest.mark.parametrize("name", ["velocity-smoothness", "distribution-shift", "tracking-error"])
+def test_every_report_table_is_whole_at_80_columns(filled, name):
+    # a real run of the command in its own terminal width: nine columns of velocity-smoothness
+    # were cut to "0.05…" and "episo…" before
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "COLUMNS": "80", "CRDAGGER_NO_TRACK": "1"}
+    r = subprocess.run(
+        [sys.executable, "-m", "crdagger.cli.main", "report", name],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    table = [line for line in r.stdout.splitlines() if line[:1] in "┏┃┡│└"]
+    assert table and max(len(line) for line in table) <= 80
+    assert "…" not in r.stdout
