@@ -218,9 +218,11 @@ def _select(
     modes: frozenset[str],
     correction_label: str,
     include_faulted: bool = False,
+    max_episodes: int | None = None,
 ) -> list[list[Any]]:
     """Episode items per group (demos, corrections), each to be split by episode separately
-    (faulted episodes skipped unless ``include_faulted``)."""
+    (faulted episodes skipped unless ``include_faulted``; only the first ``max_episodes``
+    of the selected ones, in store then episode order)."""
     from crdagger.training.datasets import (
         DEMO_MODES,
         EpisodeItem,
@@ -229,11 +231,15 @@ def _select(
     )
 
     demos, corrections = [], []
+    n = 0
     for s in stores:
         for i in training_episodes(s, include_faulted):
             mode = s.meta(i).correction_mode
             if mode not in modes:
                 continue
+            if max_episodes is not None and n >= max_episodes:
+                break
+            n += 1
             label = label_column_for(mode, correction_label)
             item = EpisodeItem(s, i, label)  # type: ignore[arg-type]
             (demos if mode in DEMO_MODES else corrections).append(item)
@@ -274,7 +280,7 @@ def _diffusion_run(
     torch.set_num_threads(cfg.num_threads)
     stores = _open_stores(request)
     width = stores[0].obs_width
-    groups = _select(stores, modes, request.correction_label)
+    groups = _select(stores, modes, request.correction_label, max_episodes=request.max_episodes)
     if not groups:
         wanted = ", ".join(sorted(modes))
         raise ValueError(

@@ -36,15 +36,29 @@ class ResidualOptions:
         head: the action head (``mlp``, the paper's; ``gaussian``; ``flow``).
         lookahead_ms: the labels' look-ahead Δt of eq. 3 [ms], or ``"auto"``: the one the
             store is already labelled with, else the latency estimated on it.
+        base_action: the residual's pose input is relative to the base's pose command (True,
+            the paper's). False (``--no-base-action``, the authors'
+            ``..._no_base_action_no_force`` variant): relative to the newest measured pose, so
+            the residual sees neither the base's command nor the robot's lag behind it (see
+            :class:`~crdagger.policies.residual.ResidualConfig`).
     """
 
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     strategy: str | None = None
     head: str = ResidualConfig.head
     lookahead_ms: float | Literal["auto"] = "auto"
+    base_action: bool = True
 
     # The flat keys of to_dict / from_dict (the vocabulary of train_request.json and the specs).
-    _KEYS = ("sampler", "sampler_weight", "sampler_window_s", "strategy", "head", "lookahead_ms")
+    _KEYS = (
+        "sampler",
+        "sampler_weight",
+        "sampler_window_s",
+        "strategy",
+        "head",
+        "lookahead_ms",
+        "base_action",
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.sampler, SamplerConfig):
@@ -65,6 +79,8 @@ class ResidualOptions:
             if not (math.isfinite(la) and la >= 0):
                 raise ValueError(f"lookahead_ms must be >= 0, got {la}")
             object.__setattr__(self, "lookahead_ms", la)
+        if not isinstance(self.base_action, bool):
+            raise ValueError(f"base_action must be true or false, got {self.base_action!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -74,6 +90,7 @@ class ResidualOptions:
             "strategy": self.strategy,
             "head": self.head,
             "lookahead_ms": self.lookahead_ms,
+            "base_action": self.base_action,
         }
 
     @classmethod
@@ -91,7 +108,8 @@ class ResidualOptions:
             weight=float(_given(d, "sampler_weight", default.weight)),
             window_s=float(_given(d, "sampler_window_s", default.window_s)),
         )
-        kw = {k: d[k] for k in ("strategy", "head", "lookahead_ms") if d.get(k) is not None}
+        given = ("strategy", "head", "lookahead_ms", "base_action")
+        kw = {k: d[k] for k in given if d.get(k) is not None}
         return cls(sampler=sampler, **kw)
 
 
@@ -118,6 +136,10 @@ class TrainRequest:
         options: the residual methods' options (``None``: the defaults). A dict of the flat
             keys of :meth:`ResidualOptions.to_dict` is accepted and validated (the studies and
             older ``train_request.json`` files pass one).
+        max_episodes: train on the first k episodes the data holds (stores in the order given,
+            each in episode order, after faulted ones are dropped; the base methods count only
+            the episodes of their correction modes); ``None``: all. Deterministic, so the
+            subsets of k < k' are nested (the correction-budget and base-quality studies).
     """
 
     method: str
@@ -130,6 +152,7 @@ class TrainRequest:
     kl_weight: float = 1.0
     correction_label: str = "pose_meas"
     options: ResidualOptions | None = None
+    max_episodes: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
@@ -145,6 +168,8 @@ class TrainRequest:
             raise ValueError(f"kl_weight must be >= 0, got {self.kl_weight}")
         if self.correction_label not in ("pose_meas", "pose_cmd"):
             raise ValueError("correction_label must be pose_meas or pose_cmd")
+        if self.max_episodes is not None and self.max_episodes < 1:
+            raise ValueError(f"max_episodes must be >= 1, got {self.max_episodes}")
 
     @property
     def residual_options(self) -> ResidualOptions:
@@ -162,6 +187,7 @@ class TrainRequest:
             "kl_weight": self.kl_weight,
             "correction_label": self.correction_label,
             "options": None if self.options is None else self.options.to_dict(),
+            "max_episodes": self.max_episodes,
         }
 
     @classmethod

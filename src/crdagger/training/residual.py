@@ -35,6 +35,8 @@ class ResidualTrainConfig:
     fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=60, warmup_steps=50, ema=False))
     geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
     """The sample geometry (stored in the checkpoint; the runtime reads it from there)."""
+    max_episodes: int | None = None
+    """Train on the first k episodes of the stores (:attr:`TrainRequest.max_episodes`)."""
 
     def __post_init__(self):
         if self.method not in RESIDUAL_METHODS:
@@ -71,7 +73,11 @@ def train_residual(
             lookahead = float(la)
     opts = config.options
     data_cfg = ResidualDataConfig(
-        use_force=use_force, geometry=config.geometry, sampler=opts.sampler
+        use_force=use_force,
+        base_action=opts.base_action,
+        geometry=config.geometry,
+        sampler=opts.sampler,
+        max_episodes=config.max_episodes,
     )
     data = build_residual_data(stores, base, data_cfg, task)
     episodes = sorted(set(data.episode.tolist()))
@@ -84,6 +90,7 @@ def train_residual(
         ResidualConfig(
             embed_dim=int(data.embedding.shape[1]),
             use_force=use_force,
+            base_action=opts.base_action,
             head=opts.head,
             geometry=data_cfg.geometry,
         )
@@ -206,7 +213,9 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
 
             lookahead = 1000.0 * estimate_store_lookahead_s(request.data[0])["lookahead_s"]
     stores = [ensure_labels(p, strategy, lookahead) for p in request.data]
-    cfg = ResidualTrainConfig(method=request.method, options=o, fit=request.fit)
+    cfg = ResidualTrainConfig(
+        method=request.method, options=o, fit=request.fit, max_episodes=request.max_episodes
+    )
     fit_result = train_residual(
         stores, request.base, request.out_dir, cfg, request.task, callbacks=callbacks, resume=resume
     )

@@ -8,7 +8,9 @@ is what it sees when running:
 - ``embedding`` ``(E,)``: the frozen base encoder on the observation history at the latest
   observation at or before the query (histories padded by repeating the first frame);
 - ``poses`` ``(P, 9)``: measured TCP poses at the query and P-1 earlier queries, relative to
-  the base reference at the query (pose9 of ``inv(T_base) @ T_meas``);
+  the base reference at the query (pose9 of ``inv(T_base) @ T_meas``); with
+  ``base_action=False`` (the contact-blind arm) relative to the measured pose at the query
+  instead, so no base command enters the input;
 - ``wrench`` ``(32, 6)``: the contact wrench every 4th row, ending at the last row ≤ the query
   that is a multiple of 4 (the stack samples its force ring on those ticks);
 - ``actions`` ``(5, 15)``: the labels (delta pose9, smoothed contact wrench) at the 5 frame
@@ -41,6 +43,9 @@ class ResidualDataError(ValueError):
 @dataclass
 class ResidualDataConfig:
     use_force: bool = True
+    base_action: bool = True
+    """False: poses relative to the measured pose at the query, not the base command
+    (:attr:`crdagger.policies.residual.ResidualConfig.base_action`)."""
     geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
     """Horizon, pose history, force window and strides: the residual's own, so samples are
     built as the runtime stack builds its inputs (the rows per query follow from the robot
@@ -48,6 +53,8 @@ class ResidualDataConfig:
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     include_faulted: bool = False
     """Also train on episodes collected under a sensor or controller fault (``meta.fault``)."""
+    max_episodes: int | None = None
+    """Only the first k training episodes (stores in order, each in episode order; None: all)."""
 
 
 @dataclass
@@ -107,6 +114,7 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
     emb, poses, wrench, actions, ep_ids, times, onsets = [], [], [], [], [], [], {}
     n_nan = 0
     sources = []
+    left = cfg.max_episodes
     for s_idx, store in enumerate(stores):
         if store.task != task:
             raise ResidualDataError(f"store {store.path} holds task {store.task!r}, not {task!r}")
@@ -118,7 +126,10 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
         reference = (info.get("config") or {}).get("reference", "pose_ref")
         n_before = len(actions)
         used = []
-        for i in training_episodes(store, cfg.include_faulted):
+        episodes = training_episodes(store, cfg.include_faulted)
+        if left is not None:  # the first k of all stores together: nested subsets for k < k'
+            episodes, left = episodes[:left], max(0, left - len(episodes))
+        for i in episodes:
             try:
                 lab = store.read(i, "labels", LABEL_FIELDS)
             except Exception:  # episodes added after decomposition have no labels
@@ -141,7 +152,10 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
                 - rows_per_query * g.pose_history_stride * np.arange(g.pose_history)[::-1][None]
             )
             hist_rows = np.clip(hist_rows, 0, n - 1)
-            rel = np.einsum("qij,qhjk->qhik", geometry.invert(T_base[q]), T_meas[hist_rows])
+            # The pose input's reference: the base command, or (contact-blind) the newest
+            # measured pose, hist_rows[:, -1] == q, as the stack's newest ring entry.
+            T_ref = T_base[q] if cfg.base_action else T_meas[q]
+            rel = np.einsum("qij,qhjk->qhik", geometry.invert(T_ref), T_meas[hist_rows])
             poses.append(geometry.matrix_to_pose9(rel))
             if cfg.use_force:
                 last = q - q % g.wrench_stride
