@@ -116,7 +116,68 @@ class BookCue:
         return Intent(T_target=target, push_world=np.array([12.0, 0, 0, 0, 0, 0]), reason="retract-too-early")
 
 
-CUES = {"gear-insert": GearCue, "book-flip": BookCue}
+class BeltCue:
+    """belt-assembly: the belt is at the wrong height for the big pulley's slot (the paper's
+    missed slotting).
+
+    Notices when the belt is on the small pulley (over 90° of its groove: lifting a belt that
+    is not there yet pulls it off) and the fingers hold it beside the big pulley (the
+    fingertip within 12 mm outside the flanges' rim and 2 cm of the groove's height) with the
+    belt at the fingertip wholly below the slot (more than 5 mm under the groove centre: half
+    the 6 mm groove plus the belt's 2 mm radius) or wholly above the top flange (more than
+    9 mm over the centre). The band is not symmetric because the slot is not: measured (the
+    task's docstring), a belt held up to 12 mm too high is still pulled into the groove by the
+    strand from the lower small pulley, while one ~8 mm too low is caught by the base.
+    Intent: move the fingertip to the groove's height and press it toward the pulley's axis
+    (3 N) — along the pulley until the slot is found; in the plane the policy keeps steering.
+    Fixed once the belt lies over 150° of the groove (as tightened) and the robot starts to
+    pull up (its reference 1 cm over the groove: the release); until then a started
+    correction goes on while the fingertip stays beside the pulley (a person who lifted the
+    belt to the slot keeps it there through the wrap, or the robot drags it back out).
+    """
+
+    human = HumanConfig(max_force_n=15.0)
+
+    def __init__(self, task):
+        from crdagger.sim.tasks import belt_assembly as ba
+
+        self.task = task
+        self._ba = ba
+
+    def reset(self, physics) -> None:
+        self._correcting = False
+
+    def __call__(self, t_s: float, physics, T_ref: np.ndarray) -> Intent | None:
+        ba, task = self._ba, self.task
+        if not task.grasped(physics):
+            self._correcting = False
+            return None
+        T = physics.robot.tcp_pose()
+        B = task.groove_centre(physics, "big")
+        rel = T[:3, 3] - B
+        rad = float(np.hypot(rel[0], rel[1]))
+        dz = float(rel[2])
+        r_rim = ba.BIG_RADIUS + ba.FLANGE_OVERHANG + ba.BELT_RADIUS
+        if not (rad <= r_rim + 0.012 and abs(dz) <= 0.02):
+            self._correcting = False
+            return None
+        if T_ref[2, 3] > B[2] + 0.01 and task.wrap_rad(physics, "big") >= math.radians(150.0):
+            self._correcting = False
+            return Intent(fixed=True, reason="belt-off-slot")
+        if not self._correcting and (
+            -0.005 <= dz <= 0.009 or task.wrap_rad(physics, "small") < math.radians(90.0)
+        ):
+            return None
+        self._correcting = True
+        target = T.copy()  # in the plane, where the policy takes it (the push adds the press)
+        target[2, 3] = B[2]
+        target[:3, :3] = T_ref[:3, :3]
+        push = np.zeros(6)
+        push[:2] = -3.0 * rel[:2] / rad
+        return Intent(T_target=target, push_world=push, reason="belt-off-slot")
+
+
+CUES = {"gear-insert": GearCue, "book-flip": BookCue, "belt-assembly": BeltCue}
 
 
 def cue_for(task):

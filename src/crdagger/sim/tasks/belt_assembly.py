@@ -111,8 +111,15 @@ the grasped belt held still runs ~3.9 k physics steps/s inside the 500 Hz robot 
 expert episode (7.7 s simulated, 15.3 k physics steps) takes 2.2-6 s wall, ~3 s typical
 (~5 k physics steps/s with the admittance loop, 2.5× real time).
 
-Not yet (issue 13): the simulated human's belt cue, the per-task orientation stiffness in
-the runtime, a height-critical slot (above), items 3-5.
+The simulated human's cue (:class:`crdagger.human.cues.BeltCue`): lifts or lowers a belt held
+outside the slot's height and presses it toward the pulley. MEASURED: on case 8 with its
+height estimate 12.7 mm too low (bias σ 6 mm) the stand-in alone stops at
+``slotted_on_big_pulley``; corrected it reaches ``tightened``, but after the release the belt
+slides off the big pulley over ~2 s (stretch ≤ 1.5 %, no tunnelling; cause not found), so
+the episode still fails. At the task's 2.5 mm bias it corrects nothing (cases 0, 5, 6, 10).
+
+Not yet (issue 13): the per-task orientation stiffness in the runtime, a height-critical
+slot (above), why a corrected belt slides off after the release, items 3-5.
 """
 
 from __future__ import annotations
