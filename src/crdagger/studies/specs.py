@@ -27,6 +27,8 @@ TOML (``tomllib``), with the fields grouped into sections::
     eval_episodes = 20              # rollouts per arm (default: the task's test cases)
     episode_s = 12.0                # cap on every episode's duration (smoke runs only)
     rounds = 3                      # multi-batch: batches; batch-size: updates after warm-up
+    budgets = [10, 20, 30, 50, 100] # correction-budget: correction episodes per point
+    base_demos = [20, 50, 150]      # base-quality: demos each base is trained on
 
     [train]
     residual_epochs = 60
@@ -60,6 +62,8 @@ STUDIES: tuple[str, ...] = (
     "multi-batch",
     "tracking",
     "main-comparison",
+    "correction-budget",
+    "base-quality",
 )
 EXECUTORS = ("local", "ray")
 
@@ -74,10 +78,26 @@ TRACKING_VARIANTS = {
     "eq2-lookahead": ("eq2", "auto"),
 }
 """tracking: variant -> (control law, labels' look-ahead: 0 ms or estimated from the store)."""
+DEFAULT_BUDGETS = (10, 20, 30, 50, 100)
+"""correction-budget: correction episodes per point (the paper used 50 to 100)."""
+DEFAULT_BASE_DEMOS = (20, 50, 150)
+"""base-quality: the demos each base is trained on (so its success spans a range)."""
 
 
-def study_variants(study: str, rounds: int = 3) -> tuple[str, ...]:
-    """The variants of ``study`` (``rounds``: multi-batch's number of batches)."""
+def budget_variant(k: int) -> str:
+    return f"{k}-episodes"
+
+
+def base_quality_variant(demos: int) -> str:
+    """The residual arm on the base trained on ``demos`` demos (its base arm: ``base-`` + it)."""
+    return f"demos-{demos}"
+
+
+def study_variants(
+    study: str, rounds: int = 3, levels: tuple[int, ...] | list[int] | None = None
+) -> tuple[str, ...]:
+    """The variants of ``study`` (``rounds``: multi-batch's number of batches; ``levels``:
+    correction-budget's budgets or base-quality's demo counts, None: the defaults)."""
     from crdagger.data.samplers import SAMPLER_KINDS
     from crdagger.policies.residual import HEADS
 
@@ -93,6 +113,8 @@ def study_variants(study: str, rounds: int = 3) -> tuple[str, ...]:
         ),
         "tracking": tuple(TRACKING_VARIANTS),
         "main-comparison": tuple(f"{c}/{m}" for c in CORRECTION_METHODS for m in UPDATE_METHODS),
+        "correction-budget": tuple(map(budget_variant, levels or DEFAULT_BUDGETS)),
+        "base-quality": tuple(map(base_quality_variant, levels or DEFAULT_BASE_DEMOS)),
     }[study]
 
 
@@ -128,6 +150,10 @@ class AblationConfig:
     episode_s: cap on each episode's duration [s] (None: the task's); for smoke runs only — a
         capped episode usually cannot finish the task.
     rounds: multi-batch: number of batches; batch-size: updates after the warm-up batch.
+    budgets: correction-budget: the correction episodes of each point, trained on the first
+        k episodes of one store (None: :data:`DEFAULT_BUDGETS`).
+    base_demos: base-quality: the demos each base is trained on, the first k of one demos
+        store (None: :data:`DEFAULT_BASE_DEMOS`).
     residual_epochs, retrain_epochs, finetune_epochs: epochs per update method family (None:
         the task's measured sizes, :class:`~crdagger.sim.tasks.base.TrainingDefaults` —
         the residual's, the base's for retraining from scratch — and 30 for finetuning).
@@ -158,6 +184,8 @@ class AblationConfig:
     eval_episodes: int | None = None
     episode_s: float | None = None
     rounds: int = 3
+    budgets: list[int] | None = None
+    base_demos: list[int] | None = None
     residual_epochs: int | None = None
     retrain_epochs: int | None = None
     finetune_epochs: int = 30
@@ -206,14 +234,29 @@ class AblationConfig:
             raise SpecError(f"lookahead_ms must be in [0, 1000] ms, got {self.lookahead_ms}")
         if not (math.isfinite(self.kl_weight) and self.kl_weight >= 0):
             raise SpecError(f"kl_weight must be >= 0, got {self.kl_weight}")
+        for k in ("budgets", "base_demos"):
+            v = getattr(self, k)
+            if v is not None:
+                if not v or any(x < 1 for x in v) or sorted(set(v)) != list(v):
+                    raise SpecError(f"{k} must be increasing numbers >= 1, got {v}")
+                setattr(self, k, [int(x) for x in v])
         if self.variants is not None:
-            valid = study_variants(self.study)
+            valid = study_variants(self.study, self.rounds, self.levels())
             bad = [v for v in self.variants if v not in valid]
             if bad or not self.variants:
                 raise SpecError(
                     f"unknown variant(s) {', '.join(map(repr, bad)) or '(none given)'} for the "
                     f"{self.study} ablation; valid: {', '.join(valid)}"
                 )
+
+    def levels(self) -> list[int] | None:
+        """correction-budget's budgets or base-quality's demo counts (their defaults where
+        unset); None for the other studies."""
+        if self.study == "correction-budget":
+            return list(self.budgets or DEFAULT_BUDGETS)
+        if self.study == "base-quality":
+            return list(self.base_demos or DEFAULT_BASE_DEMOS)
+        return None
 
     def identity(self) -> dict[str, Any]:
         """What must match for ``--resume`` to continue a study (not how it is executed)."""
@@ -244,6 +287,8 @@ SECTIONS: dict[str, dict[str, tuple[type, ...]]] = {
         "eval_episodes": (int,),
         "episode_s": (int, float),
         "rounds": (int,),
+        "budgets": (list,),
+        "base_demos": (list,),
     },
     "train": {
         "residual_epochs": (int,),
@@ -264,8 +309,11 @@ def _check_type(where: str, value: Any, types: tuple[type, ...]) -> Any:
     if not ok:
         names = " or ".join(t.__name__ for t in types)
         raise SpecError(f"{where} must be a {names}, got {value!r} ({type(value).__name__})")
-    if isinstance(value, list) and not all(isinstance(v, str) for v in value):
-        raise SpecError(f"{where} must be a list of strings, got {value!r}")
+    if isinstance(value, list):
+        # variants name arms; budgets and base_demos count episodes
+        kind, what = (str, "strings") if where.endswith("variants") else (int, "integers")
+        if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise SpecError(f"{where} must be a list of {what}, got {value!r}")
     return float(value) if float in types and not isinstance(value, bool) else value
 
 

@@ -56,7 +56,9 @@ def arm_evals(state: AblationState) -> list:
             m = re.search(r"-s(\d+)$", name)
             seed = int(m.group(1)) if m else 0
         out.append(ArmEval(o["arm"], int(seed), o["eval_store"], o.get("matched")))
-    order = study_variants(state.config["study"], state.config.get("rounds", 3))
+    c = state.config
+    levels = {"correction-budget": c.get("budgets"), "base-quality": c.get("base_demos")}
+    order = study_variants(c["study"], c.get("rounds", 3), levels.get(c["study"]))
     return sorted(
         out,
         key=lambda a: (
@@ -276,6 +278,27 @@ def _schedule(
     return ran
 
 
+def _level_curve(cfg: AblationConfig, summary, out_dir: Path, files: dict) -> dict:
+    """correction-budget / base-quality: ``curve.csv``, ``curve.png``; returns the findings."""
+    from crdagger.reports.ablation_curves import level_curve
+
+    levels = cfg.levels()
+    names = study_variants(cfg.study, cfg.rounds, levels)
+    curve, findings, fig = level_curve(
+        cfg.study,
+        summary,
+        dict(zip(levels, names, strict=True)),
+        title=f"ablation {cfg.study} on {cfg.task}: {cfg.seeds} seed(s), pooled",
+    )
+    curve.to_csv(out_dir / "curve.csv", index=False)
+    fig.savefig(out_dir / "curve.png", dpi=120)
+    from crdagger.reports.common import pyplot
+
+    pyplot().close(fig)
+    files["curve.csv"], files["curve.png"] = out_dir / "curve.csv", out_dir / "curve.png"
+    return findings
+
+
 _METRIC_KEY = re.compile(r"[^\w.\- /:]")
 
 
@@ -322,6 +345,8 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
         "parent_run_id": parent.run_id,
         "failed": state.failed,
     }
+    if cfg.levels() is not None:  # the curve over the budgets / the bases, and its finding
+        meta["findings"] = _level_curve(cfg, summary, out_dir, files)
     (out_dir / "ablation.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
     files["ablation.json"] = out_dir / "ablation.json"
     for f in files.values():

@@ -9,6 +9,7 @@ the jobs that depend on this one):
 * ``labels`` — a labelled copy of a store (decomposition strategy + look-ahead; a copy, so
   variants that need different labels never write into the same store);
 * ``dagger`` — rounds of collection + training (:func:`crdagger.studies.dagger.run_dagger`);
+* ``train-base`` — a base policy from scratch on the first k demos (base-quality's bases);
 * ``train-eval`` — train the variant, evaluate it; ``eval`` — evaluate a model made earlier;
   ``dagger-eval`` — DAgger rounds, then evaluate the last model.
 
@@ -84,15 +85,16 @@ def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
 
     task = get_task(ctx.task)
     store = _fresh(Path(ctx.directory) / "stores" / f"{job.name}.zarr")
+    policy = p.get("policy") or ctx.base
     ccfg = CollectConfig(
         mode=p["mode"],
-        policy=ctx.base,
+        policy=policy,
         episodes=p["episodes"],
         whole_episode=p["whole_episode"],
         seed=p["collect_seed"],
         runtime=_runtime(cfg, p["law"]),
     )
-    step.log_policy(run, ctx.base)
+    step.log_policy(run, policy)
     summary, ids = collect_to_store(task, ccfg, store)
     success = summary.rates()[task.stages[-1]][0] / max(1, len(ids))
     step.log_collect(run, summary)
@@ -183,29 +185,67 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
     }
 
 
+def _check_enough(data: list[str], k: int | None) -> None:
+    """A first-k subset needs k episodes: a smaller store would silently train on fewer."""
+    from crdagger.data.store import EpisodeStore
+
+    if k is None:
+        return
+    n = sum(len(EpisodeStore.open(d).episode_ids) for d in data)
+    if n < k:
+        raise ValueError(
+            f"{', '.join(data)} hold {n} episode(s), fewer than the {k} this arm trains on: "
+            "use a larger store, or smaller budgets / base_demos"
+        )
+
+
 def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
     from crdagger.runtime.policies import PolicySpec
     from crdagger.training.methods import TrainRequest, train
 
     method = p["method"]
+    base = p.get("base") or ctx.base  # base-quality: the residual over its level's base
     out = _fresh(Path(ctx.directory) / "models" / job.name)
     step.read_stores(run, p["data"])
+    _check_enough(p["data"], p.get("max_episodes"))
     residual = method in RESIDUAL_METHODS
     req = TrainRequest(
         method=method,
         task=ctx.task,
         data=tuple(p["data"]),
         out_dir=out,
-        base=None if method == "retrain" else Path(ctx.base),
+        base=None if method == "retrain" else Path(base),
         fit=_fit(cfg, method, job.seed),
         model=p.get("model") or {},
         kl_weight=cfg.kl_weight,
         options=p.get("options") or {},
+        max_episodes=p.get("max_episodes"),
     )
     step.log_policy(run, req.base)  # retrain: none, it starts from scratch
     step.log_train(run, train(req, [step.FitMetrics(run)]))
-    spec = PolicySpec(ctx.base, str(out)) if residual else PolicySpec(str(out))
+    spec = PolicySpec(base, str(out)) if residual else PolicySpec(str(out))
     return {**_evaluate(job, p, cfg, ctx, run, spec), "model": str(out)}
+
+
+def _job_train_base(job, p, cfg, ctx, run, tracker) -> dict:
+    """A base from scratch on the first ``max_episodes`` demos, at the base's learning rate
+    and ``retrain_epochs`` (the task's base epochs unless the spec sets them)."""
+    from crdagger.training.methods import TrainRequest, train
+
+    out = _fresh(Path(ctx.directory) / "models" / job.name)
+    step.read_stores(run, p["data"])
+    _check_enough(p["data"], p["max_episodes"])
+    req = TrainRequest(
+        method="base",
+        task=ctx.task,
+        data=tuple(p["data"]),
+        out_dir=out,
+        fit=_fit(cfg, "retrain", job.seed),
+        model=p.get("model") or {},
+        max_episodes=p["max_episodes"],
+    )
+    step.log_train(run, train(req, [step.FitMetrics(run)]))
+    return {"model": str(out), "demos": p["max_episodes"]}
 
 
 def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
@@ -272,6 +312,7 @@ JOB_KINDS: dict[str, Callable] = {
     "collect": _job_collect,
     "labels": _job_labels,
     "dagger": _job_dagger,
+    "train-base": _job_train_base,
     "train-eval": _job_train_eval,
     "eval": _job_eval,
     "dagger-eval": _job_dagger_eval,
@@ -282,6 +323,7 @@ JOB_STEPS = {
     "collect": "collect",
     "labels": "decompose",
     "dagger": "dagger",
+    "train-base": "train",
     "train-eval": "train",
     "eval": "eval",
     "dagger-eval": "dagger",

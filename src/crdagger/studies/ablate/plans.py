@@ -23,6 +23,8 @@ from crdagger.studies.specs import (
     TRACKING_VARIANTS,
     UPDATE_METHODS,
     AblationConfig,
+    base_quality_variant,
+    budget_variant,
     study_variants,
 )
 
@@ -52,7 +54,7 @@ class Job:
 
     name: str
     kind: str
-    """collect | labels | dagger | train-eval | eval | dagger-eval"""
+    """collect | labels | dagger | train-base | train-eval | eval | dagger-eval"""
     variant: str
     """The study variant, the base arm's label (``base``, ``base-eq1``), or ``""`` (preparation)."""
     seed: int
@@ -131,7 +133,7 @@ def _slug(variant: str) -> str:
 
 
 def _selected(cfg: AblationConfig) -> tuple[str, ...]:
-    return tuple(cfg.variants or study_variants(cfg.study, cfg.rounds))
+    return tuple(cfg.variants or study_variants(cfg.study, cfg.rounds, cfg.levels()))
 
 
 def _base_arm(seed: int, ctx: StudyContext, law: str | None = None) -> Job:
@@ -146,21 +148,27 @@ def _base_arm(seed: int, ctx: StudyContext, law: str | None = None) -> Job:
 
 
 def _collect_job(
-    name: str, seed: int, mode: str, episodes: int, whole: int, collect_seed: int, law=None
+    name: str,
+    seed: int,
+    mode: str,
+    episodes: int,
+    whole: int,
+    collect_seed: int,
+    law=None,
+    policy: str | None = None,
+    deps=(),
 ) -> Job:
-    return Job(
-        name,
-        "collect",
-        "",
-        seed,
-        {
-            "mode": mode,
-            "episodes": episodes,
-            "whole_episode": whole,
-            "collect_seed": collect_seed,
-            "law": law,
-        },
-    )
+    """``policy``: the policy deployed (None: the study's base)."""
+    params = {
+        "mode": mode,
+        "episodes": episodes,
+        "whole_episode": whole,
+        "collect_seed": collect_seed,
+        "law": law,
+    }
+    if policy is not None:
+        params["policy"] = policy
+    return Job(name, "collect", "", seed, params, tuple(deps))
 
 
 def _labels_job(
@@ -200,16 +208,25 @@ def _train_arm(
     options: dict | None = None,
     law: str | None = None,
     matched: str = "base",
+    max_episodes: int | None = None,
+    base: str | None = None,
+    deps=(),
 ) -> Job:
+    """``max_episodes``: train on the labels' first k episodes; ``base``: the base under the
+    residual (None: the study's); ``deps``: jobs read besides ``labels``."""
     data = [f"@{labels}.store"]
     params: dict[str, Any] = {"arm": variant, "matched": matched, "method": method, "law": law}
+    if max_episodes is not None:
+        params["max_episodes"] = max_episodes
+    if base is not None:
+        params["base"] = base
     if method == "retrain":
         data = [ctx.demos, *data]
         params["model"] = ctx.base_model
     params["data"] = data
     if method in RESIDUAL_METHODS:
         params["options"] = options or {}
-    return Job(f"{_slug(variant)}-s{seed}", "train-eval", variant, seed, params, (labels,))
+    return Job(f"{_slug(variant)}-s{seed}", "train-eval", variant, seed, params, (*deps, labels))
 
 
 def _dagger_params(cfg: AblationConfig, task: str, seed: int, **rounds: Any) -> dict[str, Any]:
@@ -468,6 +485,90 @@ def plan_multi_batch(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -
     return jobs
 
 
+# ------------------------------------------------------------------------- curves over a level
+
+
+def plan_correction_budget(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """Success against the number of correction episodes: one delta store of the largest
+    budget (the spec's store, else collected once from the base), labelled once; per seed the
+    base arm and per budget k a compliant residual trained on the store's *first k* episodes
+    (``max_episodes``), so the points are nested subsets and paired.
+
+    Collection puts its whole-episode corrections first, so a prefix would be all
+    whole-episode: a collected batch has none unless the spec sets ``whole_episode``."""
+    budgets = cfg.levels()
+    st = _strategy(cfg, ctx.task)
+    jobs: list[Job] = []
+    source, deps = ctx.corrections, ()
+    if source is None:
+        n = max(budgets)
+        jobs.append(
+            _collect_job(
+                "collect-shared", cfg.seed, "delta", n, min(cfg.whole_episode or 0, n), cfg.seed + 1
+            )
+        )
+        source, deps = "@collect-shared.store", ("collect-shared",)
+    lab = f"labels-{st}"
+    jobs.append(_labels_job(lab, source, st, _lookahead(cfg), cfg.seed, deps))
+    for s in seeds:
+        jobs.append(_base_arm(s, ctx))
+        for k in budgets:
+            opts = residual_options(st, lab)
+            jobs.append(
+                _train_arm(
+                    budget_variant(k), s, "compliant-residual", lab, ctx, opts, max_episodes=k
+                )
+            )
+    return jobs
+
+
+def plan_base_quality(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
+    """Gain against base quality: one base per demo count d (``train-base-demos-<d>``, the
+    first d episodes of one demos store, the study base's architecture, the base's epochs:
+    ``retrain_epochs``); per seed and base its own base arm (``base-demos-<d>``), a delta batch
+    of ``episodes`` collected on it, and a compliant residual on that base trained on it
+    (``demos-<d>``, matched with ``base-demos-<d>``). The demos: the spec's store, else the
+    largest count of expert demos collected once. One base per level (not per seed): the
+    repeats vary collection, residual training and evaluation."""
+    levels = cfg.levels()
+    n = _episodes(cfg)
+    st = _strategy(cfg, ctx.task)
+    jobs: list[Job] = []
+    demos, deps = ctx.demos, ()
+    if demos is None:
+        jobs.append(_collect_job("collect-demos", cfg.seed, "expert", max(levels), 0, cfg.seed + 1))
+        demos, deps = "@collect-demos.store", ("collect-demos",)
+    for d in levels:
+        params = {"data": [demos], "max_episodes": d, "model": ctx.base_model}
+        jobs.append(Job(f"train-base-{d}", "train-base", "", cfg.seed, params, deps))
+    for s in seeds:
+        for d in levels:
+            v, tb = base_quality_variant(d), f"train-base-{d}"
+            base = f"@{tb}.model"
+            arm = f"base-{v}"
+            jobs.append(
+                Job(
+                    f"{arm}-s{s}",
+                    "eval",
+                    arm,
+                    s,
+                    {"arm": arm, "base": base, "residual": None, "law": None},
+                    (tb,),
+                )
+            )
+            col, lab = f"collect-{v}-s{s}", f"labels-{v}-s{s}"
+            whole = _whole(cfg, ctx.task, n)
+            jobs.append(_collect_job(col, s, "delta", n, whole, s + 1, policy=base, deps=(tb,)))
+            jobs.append(_labels_job(lab, f"@{col}.store", st, _lookahead(cfg), s, (col,)))
+            opts = residual_options(st, lab)
+            jobs.append(
+                _train_arm(
+                    v, s, "compliant-residual", lab, ctx, opts, matched=arm, base=base, deps=(tb,)
+                )
+            )
+    return jobs
+
+
 PLANNERS: dict[str, Planner] = {
     "sampling": plan_sampling,
     "decomposition": plan_decomposition,
@@ -478,6 +579,8 @@ PLANNERS: dict[str, Planner] = {
     "multi-batch": plan_multi_batch,
     "tracking": plan_tracking,
     "main-comparison": plan_main_comparison,
+    "correction-budget": plan_correction_budget,
+    "base-quality": plan_base_quality,
 }
 
 
@@ -488,8 +591,19 @@ def plan_jobs(cfg: AblationConfig, ctx: StudyContext) -> list[Job]:
 
 
 def _prune(jobs: list[Job], keep: set[str]) -> list[Job]:
-    """Drop unselected variants and the preparation only they needed (base arms stay)."""
-    arms = [j for j in jobs if j.is_arm and (j.variant in keep or j.variant.startswith("base"))]
+    """Drop unselected variants and the preparation only they needed. Base arms stay; one that
+    evaluates a base made in the study (base-quality's, it has deps) only where a kept arm is
+    matched with it."""
+    matched = {j.params.get("matched") for j in jobs if j.is_arm and j.variant in keep}
+    arms = [
+        j
+        for j in jobs
+        if j.is_arm
+        and (
+            j.variant in keep
+            or (j.variant.startswith("base") and (not j.deps or j.variant in matched))
+        )
+    ]
     need = {j.name for j in arms}
     by_name = {j.name: j for j in jobs}
     stack = [d for j in arms for d in j.deps]
@@ -511,6 +625,10 @@ def _needs(cfg: AblationConfig) -> tuple[bool, bool]:
         v.endswith("retrain") for v in selected
     )
     collect = cfg.corrections == "collect" or (cfg.corrections is None and cfg.episodes is not None)
+    if cfg.study == "base-quality":  # the spec's demos, else collected (enough for every level)
+        return cfg.demos is not None, False
+    if cfg.study == "correction-budget":  # the spec's store, else collected (the largest budget)
+        return False, cfg.corrections not in (None, "collect")
     return demos, cfg.study in SHARED_STORE_STUDIES and not collect
 
 
@@ -550,7 +668,7 @@ def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
         else None
     )
     model: dict[str, Any] = {}
-    if needs_demos:
+    if needs_demos or cfg.study == "base-quality":  # a new network: the base's architecture
         model = {k: v for k, v in read_checkpoint(base).model_config.items() if k != "obs_dim"}
     return StudyContext(
         task=task,

@@ -1,0 +1,124 @@
+"""Planning of the level studies (nothing runs; fast): correction-budget's nested subsets of
+one store, base-quality's one base per demo count with its own base arm, collection and
+residual; the variant names follow the spec's levels."""
+
+from __future__ import annotations
+
+import pytest
+from test_ablate_plan import by_name, check_graph, ctx
+
+from crdagger.studies.ablate import plan_jobs, study_variants
+from crdagger.studies.specs import AblationConfig, SpecError, load_spec
+
+
+def test_correction_budget_trains_every_budget_on_a_prefix_of_one_store():
+    cfg = AblationConfig(study="correction-budget", seeds=2, budgets=[5, 10, 20])
+    jobs = plan_jobs(cfg, ctx(corrections=None))
+    check_graph(jobs)
+    j = by_name(jobs)
+    # one store of the largest budget, collected once, without whole-episode corrections (they
+    # come first in a collected batch, so a prefix would be all whole-episode), labelled once
+    assert [x.name for x in jobs if x.kind == "collect"] == ["collect-shared"]
+    assert j["collect-shared"].params["episodes"] == 20
+    assert j["collect-shared"].params["whole_episode"] == 0
+    [lab] = [x.name for x in jobs if x.kind == "labels"]
+    assert study_variants("correction-budget", levels=[5, 10, 20]) == (
+        "5-episodes",
+        "10-episodes",
+        "20-episodes",
+    )
+    for s in (0, 1):
+        for k in (5, 10, 20):
+            arm = j[f"{k}-episodes-s{s}"]
+            # the same labelled store, its first k episodes: nested, so the points pair up
+            assert arm.params["data"] == [f"@{lab}.store"] and arm.params["max_episodes"] == k
+            assert arm.params["matched"] == "base" and arm.seed == s
+            assert arm.params["method"] == "compliant-residual"
+        assert j[f"base-s{s}"].params["base"] == "/m/base"
+    # a store the spec names is used as it is (no collection)
+    named = plan_jobs(
+        AblationConfig(study="correction-budget", budgets=[5], corrections="/s/c.zarr"),
+        ctx(corrections="/s/c.zarr"),
+    )
+    assert "collect-shared" not in by_name(named)
+    assert by_name(named)["labels-whole-episode"].params["source"] == "/s/c.zarr"
+
+
+def test_correction_budget_defaults_to_the_issues_budgets():
+    arms = [
+        j.variant for j in plan_jobs(AblationConfig(study="correction-budget"), ctx()) if j.is_arm
+    ]
+    assert arms == [
+        "base",
+        "10-episodes",
+        "20-episodes",
+        "30-episodes",
+        "50-episodes",
+        "100-episodes",
+    ]
+
+
+def test_base_quality_one_base_per_level_each_with_its_own_base_arm_and_corrections():
+    cfg = AblationConfig(study="base-quality", seeds=2, base_demos=[3, 9], episodes=4)
+    c = ctx(demos=None)
+    c.base_model = {"down_dims": [16, 32]}
+    jobs = plan_jobs(cfg, c)
+    check_graph(jobs)
+    j = by_name(jobs)
+    # the largest count of expert demos collected once; the bases train on nested prefixes
+    assert (
+        j["collect-demos"].params["mode"] == "expert" and j["collect-demos"].params["episodes"] == 9
+    )
+    for d in (3, 9):
+        tb = j[f"train-base-{d}"]
+        assert tb.kind == "train-base" and tb.deps == ("collect-demos",)
+        assert tb.params == {
+            "data": ["@collect-demos.store"],
+            "max_episodes": d,
+            "model": {"down_dims": [16, 32]},
+        }
+    assert [x.name for x in jobs if x.kind == "train-base"] == ["train-base-3", "train-base-9"]
+    for s in (0, 1):
+        for d in (3, 9):
+            base = f"@train-base-{d}.model"
+            b = j[f"base-demos-{d}-s{s}"]
+            assert b.kind == "eval" and b.params["base"] == base and b.seed == s
+            col = j[f"collect-demos-{d}-s{s}"]
+            # corrections collected on this level's base, the same number for every base
+            assert col.params["policy"] == base and col.params["episodes"] == 4
+            assert f"train-base-{d}" in col.deps
+            arm = j[f"demos-{d}-s{s}"]
+            assert arm.params["base"] == base and arm.params["matched"] == f"base-demos-{d}"
+            assert arm.params["data"] == [f"@labels-demos-{d}-s{s}.store"]
+            assert set(arm.deps) == {f"train-base-{d}", f"labels-demos-{d}-s{s}"}
+            assert "max_episodes" not in arm.params  # the whole batch of its own base
+
+
+def test_base_quality_subset_keeps_only_that_levels_base_and_a_named_demos_store():
+    cfg = AblationConfig(study="base-quality", base_demos=[3, 9], variants=["demos-9"])
+    names = {j.name for j in plan_jobs(cfg, ctx(demos=None))}
+    assert names == {
+        "collect-demos",
+        "train-base-9",
+        "base-demos-9-s0",
+        "collect-demos-9-s0",
+        "labels-demos-9-s0",
+        "demos-9-s0",
+    }
+    named = plan_jobs(AblationConfig(study="base-quality", base_demos=[3]), ctx(demos="/s/d.zarr"))
+    assert "collect-demos" not in by_name(named)
+    assert by_name(named)["train-base-3"].params["data"] == ["/s/d.zarr"]
+
+
+def test_levels_are_validated_in_specs(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('study = "correction-budget"\n[sizes]\nbudgets = [10, 5]\n')
+    with pytest.raises(SpecError, match=r"budgets must be increasing numbers >= 1"):
+        load_spec(p)
+    p.write_text('study = "base-quality"\n[sizes]\nbase_demos = ["a"]\n')
+    with pytest.raises(SpecError, match=r"sizes\.base_demos must be a list of integers"):
+        load_spec(p)
+    p.write_text('study = "correction-budget"\nvariants = ["7-episodes"]\n[sizes]\nbudgets = [7]\n')
+    assert load_spec(p).variants == ["7-episodes"]
+    with pytest.raises(SpecError, match=r"unknown variant.*'7-episodes'.*valid: 10-episodes"):
+        AblationConfig(study="correction-budget", variants=["7-episodes"])
