@@ -39,6 +39,7 @@ def collect(
     case_seed: Annotated[int | None, typer.Option("--case-seed", help="With --cases test: a fresh test list drawn with this seed.")] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     inject_faults: Annotated[str | None, typer.Option("--inject-faults", help="Test faults of the simulated arm, as KEY:VALUE,...: nan, spike, dropout (probability per 2 ms step of a NaN, a spike-n (150 N) spike or a stale wrist F/T reading), jitter-ms (extra command latency, uniform), seed. E.g. nan:0.001,spike:0.002,dropout:0.01,jitter-ms:4,seed:1. Faulted episodes are stored flagged; training skips them.")] = None,
+    obs: Annotated[str, typer.Option("--obs", help="lowdim (the task's noisy pose estimates) or image (also the wrist camera's RGB frames at the observation rate, an `image` stream; needs offscreen GL: MUJOCO_GL=egl or osmesa).")] = "lowdim",
     json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
 ) -> None:
     """Collect episodes (demos, rollouts or corrections) into an episode store."""
@@ -51,6 +52,17 @@ def collect(
         fail(f"unknown --cases {cases!r}; valid: {', '.join(CASE_SETS)}")
     if episodes < 1:
         fail(f"--episodes must be >= 1, got {episodes}")
+    from crdagger.runtime.episode import OBS_KINDS
+
+    if obs not in OBS_KINDS:
+        fail(f"unknown --obs {obs!r}; valid: {', '.join(OBS_KINDS)}")
+    if obs == "image":
+        from crdagger.sim.camera import get_renderer
+
+        try:
+            get_renderer()  # no GL: say so before any store is created
+        except RuntimeError as e:
+            fail(str(e))
     faults = None
     if inject_faults is not None:
         from crdagger.sim.robot import FaultInjection
@@ -69,7 +81,7 @@ def collect(
         out = out or workspace.new_store_path(t.name, KIND[mode])
     except OSError as e:
         fail(f"cannot create a store under {workspace.data_dir()}: {e.strerror or e}")
-    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults)
+    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults, obs)
     if json:
         print_json(payload)
         return
@@ -89,7 +101,7 @@ def collect(
     console.print(f"{len(ids)} episodes in {summary.wall_s:.1f} s{extra} → {out}")
 
 
-def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults=None):
+def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults=None, obs="lowdim"):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from crdagger.data.errors import StoreError
@@ -99,10 +111,10 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
     from crdagger.tracking.step import log_collect, log_episode, log_policy, open_step, wrote_store
 
     try:
-        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode, runtime=RuntimeConfig(faults=faults))
+        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode, runtime=RuntimeConfig(faults=faults, obs=obs))
     except ValueError as e:
         fail(str(e))
-    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed}
+    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed, "obs": obs}
     tracker = get_tracker(no_track=no_track)
     with open_step(tracker, "collect", t.name, name=f"collect-{mode}-{t.name}", params=params) as mlrun:
         log_policy(mlrun, pol, residual)

@@ -65,6 +65,11 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         )
         + f"  {info['episodes']} episodes ({info['duration_s_total']:.1f} s)  success {rate}"
         f"  {_human_bytes(info['bytes'])} on disk"
+        + (
+            f", {_human_bytes(info['bytes_per_episode'])} per episode"
+            if info["bytes_per_episode"] is not None
+            else ""
+        )
     )
     if info["corrupt_episodes"]:
         console.print(
@@ -76,7 +81,7 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
         )
     _print_faulted(info["faulted_episodes"])
     table = Table(title="streams")
-    for col in ("stream", "episodes", "rows", "rate [Hz]", "size"):
+    for col in ("stream", "episodes", "rows", "rate [Hz]", "size", "per episode"):
         table.add_column(col, justify="left" if col == "stream" else "right")
     for name, s in info["streams"].items():
         if s["rate_hz"] is not None:
@@ -85,7 +90,15 @@ def info_cmd(store: StoreArg, json: Json = False) -> None:
             r = f"{s['events_per_episode']:.1f} events/ep"
         else:
             r = "-"
-        table.add_row(name, str(s["episodes"]), str(s["rows"]), r, _human_bytes(s["bytes"]))
+        per = s["bytes_per_episode"]
+        table.add_row(
+            name,
+            str(s["episodes"]),
+            str(s["rows"]),
+            r,
+            _human_bytes(s["bytes"]),
+            _human_bytes(per) if per is not None else "-",
+        )
     console.print(table)
     modes = Table(title="correction modes")
     modes.add_column("mode")

@@ -80,6 +80,8 @@ def test_buttons_default_to_no_events():
 def test_chunk_rows_are_powers_of_two_near_target():
     for spec in (*STREAMS.values(), LABEL_SPEC):
         for f in spec.all_fields:
+            if spec.field_spec(f).shape_attr is not None:
+                continue  # image frames: one or a few per chunk (test_store_images)
             rows = chunk_rows_for(spec.field_spec(f), width=40)
             assert rows & (rows - 1) == 0 and 16 <= rows <= 8192
     assert chunk_rows_for(STREAMS["robot"].field_spec("pose_meas")) == 4096  # 4096 * 56 B ~ 229 KiB

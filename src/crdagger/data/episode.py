@@ -81,7 +81,15 @@ def check_block(
     out: dict[str, np.ndarray] = {"t": t}
     for name, fspec in spec.fields.items():
         x = np.asarray(arrays[name])
-        if None in fspec.row_shape:
+        if fspec.shape_attr is not None:
+            # A per-store shape (image height and width): the store checks it across episodes.
+            if not fspec.matches(x.shape[1:]):
+                want = tuple("*" if d is None else d for d in fspec.row_shape)
+                raise ValueError(
+                    f"stream {spec.name!r} field {name!r}: expected rows of shape {want}, got "
+                    f"shape {x.shape}"
+                )
+        elif None in fspec.row_shape:
             # A task-dependent width: the first block fixes it, later blocks must agree.
             if x.ndim != 1 + len(fspec.row_shape):
                 raise ValueError(
@@ -95,13 +103,22 @@ def check_block(
                 raise ValueError(
                     f"stream {spec.name!r} field {name!r}: width {got} != store width {width}"
                 )
-        row = fspec.resolve(width) if None in fspec.row_shape else fspec.row_shape
+        if fspec.shape_attr is not None:
+            row = x.shape[1:]
+        else:
+            row = fspec.resolve(width) if None in fspec.row_shape else fspec.row_shape
         if x.shape != (n, *row):
             raise ValueError(
                 f"stream {spec.name!r} field {name!r}: expected shape {(n, *row)}, got {x.shape}"
             )
         if x.dtype.kind == "f" and fspec.np_dtype.kind in "iub":
             raise ValueError(f"stream {spec.name!r} field {name!r}: floats given for {fspec.dtype}")
+        if x.dtype.kind in "iu" and x.dtype != fspec.np_dtype and x.size:
+            info = np.iinfo(fspec.np_dtype) if fspec.np_dtype.kind in "iu" else None
+            if info is not None and (x.min() < info.min or x.max() > info.max):
+                raise ValueError(
+                    f"stream {spec.name!r} field {name!r}: values outside {fspec.dtype}'s range"
+                )
         x = x.astype(fspec.np_dtype, copy=False)
         if x.dtype.kind == "f" and not np.all(np.isfinite(x)):
             bad = int(np.argmax(~np.isfinite(x).reshape(n, -1).all(axis=1)))
@@ -152,7 +169,7 @@ class Episode:
         for name, arrays in self.streams.items():
             spec = stream_spec(name)
             clean[name], w = check_block(spec, arrays)
-            if any(None in f.row_shape for f in spec.fields.values()):
+            if any(f.has_width for f in spec.fields.values()):
                 width = w
         if len(clean["robot"]["t"]) == 0:
             raise ValueError("episode has no robot samples")

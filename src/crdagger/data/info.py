@@ -1,4 +1,5 @@
-"""A summary of a store: episodes, streams with their rates and sizes, modes, success, faults."""
+"""A summary of a store: episodes, streams with their rates and sizes (in all and per episode),
+modes, success, faults."""
 
 from __future__ import annotations
 
@@ -69,6 +70,7 @@ def store_info(path: str | os.PathLike[str]) -> dict[str, Any]:
             "rate_hz": float(np.median(rates)) if rates and not STREAMS[name].events else None,
             "events_per_episode": rows / len(present) if present and STREAMS[name].events else None,
             "bytes": int(size),
+            "bytes_per_episode": size / len(present) if present else None,
         }
     n = len(table)
     modes = table["correction_mode"].value_counts().to_dict() if n else {}
@@ -96,6 +98,7 @@ def store_info(path: str | os.PathLike[str]) -> dict[str, Any]:
             str(i): store.meta(i).fault for i in ids if store.meta(i).fault is not None
         },
         "obs_width": store.obs_width,
+        "image_shape": list(store.image_shape) if store.image_shape else None,
         "duration_s_total": float(table["duration_s"].sum()) if n else 0.0,
         "modes": {str(k): int(v) for k, v in modes.items()},
         "success": success,
@@ -105,4 +108,8 @@ def store_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         "labels": labels,
         "labels_bytes": dir_size_bytes(Path(store.path) / LABELS_DIR),
         "bytes": dir_size_bytes(store.path),
+        # The episodes' own bytes (labels and store metadata apart), per readable episode.
+        "bytes_per_episode": (
+            sum(dir_size_bytes(store.episode_dir(i)) for i in ids) / len(ids) if ids else None
+        ),
     }

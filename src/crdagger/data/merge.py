@@ -65,6 +65,9 @@ def merge_stores(
     widths = {s.obs_width for s in stores} - {None}
     if len(widths) > 1:
         raise StoreError(f"inputs have different obs widths {sorted(widths)}; cannot merge")
+    shapes = {s.image_shape for s in stores} - {None}
+    if len(shapes) > 1:
+        raise StoreError(f"inputs have different image shapes {sorted(shapes)}; cannot merge")
     task = tasks[0] if len(tasks) == 1 else MIXED_TASK
     tmp = out.parent / f".{out.name}.merging-{uuid.uuid4().hex}"
     try:
@@ -74,6 +77,7 @@ def merge_stores(
             {
                 "tasks": tasks,
                 "obs_width": next(iter(widths)) if widths else None,
+                **({"image_shape": list(next(iter(shapes)))} if shapes else {}),
                 "merged_from": [
                     {"path": str(s.path), "task": s.task, "episodes": len(s)} for s in stores
                 ],

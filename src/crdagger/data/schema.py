@@ -22,12 +22,16 @@ Versions:
   them by default). Version-1 stores are read as before (no checksums to verify, faults taken
   from the controller fault recorded in ``extra["fault"]``); episodes appended to one by this
   code are checksummed, and the root keeps version 1 (its older episodes still have none).
+  Later in version 2, an optional stream: ``image`` (wrist-camera frames, uint8, root attribute
+  ``image_shape``). Nothing else changed, so every store without images reads exactly as before;
+  a reader older than the stream refuses one with images by the stream's name.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -72,12 +76,17 @@ class FieldSpec:
     """One column of a stream.
 
     ``row_shape`` is the shape of one row; ``None`` entries are task-dependent widths fixed per
-    store (``obs``). ``unit`` and ``frame`` are documentation only.
+    store (``obs``). With ``shape_attr`` the ``None`` entries are instead fixed per store by the
+    root attribute of that name, which holds the whole row shape (``image``: height and width).
+    ``chunk_bytes``: target uncompressed bytes per chunk instead of the default (images: one
+    frame or a few per chunk, so a read of a few frames decodes no more than it needs).
     """
 
     dtype: str
     row_shape: tuple[int | None, ...]
     doc: str
+    shape_attr: str | None = None
+    chunk_bytes: int | None = None
 
     def __post_init__(self) -> None:
         np.dtype(self.dtype)  # raises on an unknown dtype name
@@ -88,11 +97,27 @@ class FieldSpec:
     def np_dtype(self) -> np.dtype:
         return np.dtype(self.dtype)
 
-    def resolve(self, width: int | None) -> tuple[int, ...]:
-        """Row shape with the task-dependent width substituted."""
+    @property
+    def has_width(self) -> bool:
+        """Whether the row holds the store's task-dependent ``obs`` width."""
+        return None in self.row_shape and self.shape_attr is None
+
+    def resolve(self, width: int | None, shape: Sequence[int] | None = None) -> tuple[int, ...]:
+        """Row shape with the task-dependent width (or, for a ``shape_attr`` field, the store's
+        ``shape``) substituted."""
+        if self.shape_attr is not None:
+            if shape is None:
+                raise ValueError(f"this field's shape is per store ({self.shape_attr}); pass it")
+            return tuple(int(d) for d in shape)
         if None in self.row_shape and width is None:
             raise ValueError("this field has a task-dependent width; pass it")
         return tuple(width if d is None else d for d in self.row_shape)  # type: ignore[misc]
+
+    def matches(self, row: Sequence[int]) -> bool:
+        """Whether ``row`` fits the row shape (``None`` entries match any size)."""
+        return len(row) == len(self.row_shape) and all(
+            d is None or d == r for d, r in zip(self.row_shape, row, strict=True)
+        )
 
 
 @dataclass(frozen=True)
@@ -218,6 +243,23 @@ STREAMS: dict[str, StreamSpec] = {
             doc="ground truth of the (simulated) human's wrench on the handle; never a policy input",
             fields={"wrench": FieldSpec("float64", (6,), "human wrench [N, N·m], tool frame")},
         ),
+        StreamSpec(
+            name="image",
+            required=False,
+            nominal_rate_hz=None,
+            strict_time=True,
+            doc="wrist-camera frames at the observation rate (the base's 10 Hz), `--obs image`",
+            fields={
+                "rgb": FieldSpec(
+                    "uint8",
+                    (None, None, 3),
+                    "RGB frame (height, width, 3), rows top to bottom; size per store "
+                    "(root attr image_shape)",
+                    shape_attr="image_shape",
+                    chunk_bytes=64 * 1024,
+                )
+            },
+        ),
     )
 }
 
@@ -249,12 +291,17 @@ LABEL_SPEC = StreamSpec(
 )
 
 
-def chunk_rows_for(spec: FieldSpec, width: int | None = None) -> int:
-    """Rows per chunk for a field: a power of two near the target chunk size."""
-    row_bytes = spec.np_dtype.itemsize * math.prod(spec.resolve(width))
-    rows = max(1, _TARGET_CHUNK_BYTES // max(row_bytes, 1))
+def chunk_rows_for(
+    spec: FieldSpec, width: int | None = None, shape: Sequence[int] | None = None
+) -> int:
+    """Rows per chunk for a field: a power of two near the target chunk size (a field with its
+    own ``chunk_bytes`` may go down to one row per chunk)."""
+    row_bytes = spec.np_dtype.itemsize * math.prod(spec.resolve(width, shape))
+    target = spec.chunk_bytes or _TARGET_CHUNK_BYTES
+    rows = max(1, target // max(row_bytes, 1))
     rows = 1 << (rows.bit_length() - 1)
-    return int(min(max(rows, _MIN_CHUNK_ROWS), _MAX_CHUNK_ROWS))
+    low = 1 if spec.chunk_bytes else _MIN_CHUNK_ROWS
+    return int(min(max(rows, low), _MAX_CHUNK_ROWS))
 
 
 class CorrectionMode(StrEnum):
@@ -380,6 +427,13 @@ class EpisodeMeta:
         return cls(**known)
 
 
+def _described_shape(f: FieldSpec) -> list[Any]:
+    if f.shape_attr is not None:  # image: ["height", "width", 3]
+        names = iter(("height", "width"))
+        return [next(names, "size") if d is None else d for d in f.row_shape]
+    return ["width" if d is None else d for d in f.row_shape]
+
+
 def schema_description() -> dict[str, Any]:
     """The stream table as JSON, written into every store's root attributes for plain readers."""
     out: dict[str, Any] = {}
@@ -391,7 +445,7 @@ def schema_description() -> dict[str, Any]:
             "fields": {
                 name: {
                     "dtype": f.dtype,
-                    "row_shape": ["width" if d is None else d for d in f.row_shape],
+                    "row_shape": _described_shape(f),
                     "doc": f.doc,
                 }
                 for name, f in (("t", _TIME), *s.fields.items())

@@ -324,6 +324,16 @@ class EpisodeStore:
         return None if w is None else int(w)
 
     @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """``(height, width, 3)`` of this store's ``image`` frames (``None`` until one is written)."""
+        return self.row_shape_of("image_shape")  # type: ignore[return-value]
+
+    def row_shape_of(self, attr: str) -> tuple[int, ...] | None:
+        """The per-store row shape a ``FieldSpec.shape_attr`` names (``None`` if not set yet)."""
+        v = self._attrs.get(attr)
+        return None if v is None else tuple(int(d) for d in v)
+
+    @property
     def attrs(self) -> dict[str, Any]:
         """Root attributes (a copy)."""
         return json.loads(json.dumps(self._attrs))
@@ -730,6 +740,15 @@ class EpisodeWriter:
         elif current != width:
             raise ValueError(f"obs width {width} != store {self.path} obs width {current}")
 
+    def _set_row_shape(self, attr: str, shape: tuple[int, ...]) -> None:
+        current = self.store.row_shape_of(attr)
+        if current is None:
+            root = zarr.open_group(self._zstore, mode="r+")
+            root.attrs[attr] = [int(d) for d in shape]
+            self.store.refresh()
+        elif current != tuple(shape):
+            raise ValueError(f"{attr} {tuple(shape)} != store {self.path} {attr} {current}")
+
     def _commit_dir(self, staging_dir: Path) -> int:
         """Make a fully written episode directory visible as the next episode."""
         ep_root = self.path / EPISODES_DIR
@@ -791,6 +810,7 @@ class EpisodeRecorder:
         self._last_t: dict[str, float] = {}
         self._arrays: dict[tuple[str, str], zarr.Array] = {}
         self._width = writer.store.obs_width
+        self._shapes: dict[str, tuple[int, ...]] = {}  # shape_attr -> row shape (images)
         self._done = False
         self.dir.mkdir(parents=True)
         self._root = zarr.create_group(self._zstore, zarr_format=3)
@@ -847,8 +867,21 @@ class EpisodeRecorder:
             raise StoreError("this episode was already committed or aborted")
         spec = stream_spec(stream)
         block, width = check_block(spec, arrays, self._width, self._last_t.get(stream))
-        if any(None in f.row_shape for f in spec.fields.values()):
+        if any(f.has_width for f in spec.fields.values()):
             self._width = width
+        for name, f in spec.fields.items():
+            if f.shape_attr is not None:
+                # Every frame of a store has one size: this episode's earlier blocks, the store.
+                row = tuple(block[name].shape[1:])
+                want = self._shapes.get(f.shape_attr) or self._writer.store.row_shape_of(
+                    f.shape_attr
+                )
+                if want is not None and row != want:
+                    raise ValueError(
+                        f"stream {stream!r} field {name!r}: rows of shape {row} != "
+                        f"{f.shape_attr} {want} of store {self._writer.path}"
+                    )
+                self._shapes[f.shape_attr] = row
         n = len(block["t"])
         if n:
             self._last_t[stream] = float(block["t"][-1])
@@ -876,7 +909,9 @@ class EpisodeRecorder:
             )
             n = len(data)
             if first:
-                rows = chunk_rows_for(spec.field_spec(f), self._width)
+                fs = spec.field_spec(f)
+                shape = data.shape[1:] if fs.shape_attr is not None else None
+                rows = chunk_rows_for(fs, self._width, shape)
                 self._arrays[stream, f] = _write_array(
                     self._zstore, f"{stream}/{f}", data, rows, final=final
                 )
@@ -907,6 +942,8 @@ class EpisodeRecorder:
             raise ValueError("episode has no robot samples")
         if "obs" in self._written and self._width is not None:
             self._writer._set_obs_width(self._width)
+        for attr, shape in self._shapes.items():
+            self._writer._set_row_shape(attr, shape)
         t_robot = self._arrays["robot", "t"]
         duration = float(t_robot[-1]) if t_robot.shape[0] else 0.0
         self._root.attrs.update(

@@ -105,10 +105,19 @@ def _check_stream(
         except EpisodeCorruptError as e:
             out.append(_problem_from(e))
             continue
-        if None in fspec.row_shape and width is None:
+        if fspec.shape_attr is not None:
+            shape = store.row_shape_of(fspec.shape_attr)
+            if shape is None:
+                out.append(
+                    Problem(f"per-store shape but the store has no {fspec.shape_attr}", i, name, f)
+                )
+                continue
+            row = fspec.resolve(width, shape)
+        elif None in fspec.row_shape and width is None:
             out.append(Problem("task-dependent width but the store has no obs_width", i, name, f))
             continue
-        row = fspec.resolve(width)
+        else:
+            row = fspec.resolve(width)
         if tuple(arr.shape[1:]) != row:
             out.append(Problem(f"row shape {arr.shape[1:]} != schema {row}", i, name, f))
         if np.dtype(arr.dtype) != fspec.np_dtype:

@@ -16,7 +16,9 @@ field for field): ``robot`` at 500 Hz — ``t`` [s], ``pose_meas``/``pose_cmd``/
 pose7 ``[x, y, z, qw, qx, qy, qz]`` in world, ``twist_meas`` (6,) [m/s, rad/s] TCP frame,
 ``wrench_wrist`` / ``wrench_contact`` (6,) [N, N·m] TCP frame; ``human_wrench`` at 500 Hz
 (``wrench`` (6,) TCP frame, zeros without a human); ``obs`` at the policy rate; ``buttons``
-events (``state`` int8; empty without a human).
+events (``state`` int8; empty without a human); with ``RuntimeConfig(obs="image")`` also
+``image`` at the observation rate (``rgb`` (H, W, 3) uint8 from the wrist camera,
+:mod:`crdagger.sim.camera`, rendered on the same ticks as ``obs``).
 
 Why the loop is hand-written and lean: Python overhead, not physics, dominates a 500 Hz step
 (DESIGN.md §8), so arrays are preallocated and rotations are stored as matrices and converted
@@ -36,6 +38,10 @@ from crdagger import geometry
 from crdagger.control import AdmittanceConfig, AdmittanceController
 from crdagger.sim.robot import FaultInjection, ServoConfig
 from crdagger.sim.tasks.base import Case, Policy, Task, TaskPhysics
+
+OBS_KINDS = ("lowdim", "image")
+"""What an episode records as the policy's view: ``lowdim`` (the task's noisy pose estimates)
+or ``image`` (those plus wrist-camera frames)."""
 
 
 class Human(Protocol):
@@ -70,6 +76,8 @@ class RuntimeConfig:
         check_health: record the deepest penetration (sampled at the stage rate).
         faults: faults the simulated arm injects (F/T NaN, spikes, dropouts, latency jitter),
             for testing what collection does with them; ``None`` (the default) injects none.
+        obs: ``lowdim`` (default) or ``image`` (also render the wrist camera at the
+            observation rate into an ``image`` stream; needs an offscreen GL context).
     """
 
     obs_rate_hz: float | None = None
@@ -80,8 +88,11 @@ class RuntimeConfig:
     admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
     check_health: bool = True
     faults: FaultInjection | None = None
+    obs: str = "lowdim"
 
     def __post_init__(self):
+        if self.obs not in OBS_KINDS:
+            raise ValueError(f"obs must be one of {', '.join(OBS_KINDS)}, got {self.obs!r}")
         for name in ("obs_rate_hz", "duration_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
@@ -166,6 +177,7 @@ class EpisodeRecording:
                 "corrections",
                 "inject_faults",
                 "injected_faults",
+                "camera",
             )
             if k in m
         }
@@ -237,6 +249,12 @@ def run_episode(
     ctrl = AdmittanceController(cfg.admittance)
     T0 = robot.tcp_pose()
     ctrl.reset(T0)
+    camera = None
+    if cfg.obs == "image":
+        # Its noise has its own seeded generator: the low-dim streams stay bit-identical.
+        from crdagger.sim.camera import WristCamera
+
+        camera = WristCamera(physics, task.config.camera, seed)
     policy.reset(physics)
     if human is not None:
         human.reset(physics)
@@ -250,6 +268,8 @@ def run_episode(
     w_wrist, w_contact, w_human = np.empty((n_max, 6)), np.empty((n_max, 6)), np.zeros((n_max, 6))
     n_obs_max = n_max // obs_every + 1
     obs_t, obs_arr = np.empty(n_obs_max), np.empty((n_obs_max, task.obs_dim), dtype=np.float32)
+    if camera is not None:
+        frames = np.empty((n_obs_max, *camera.config.frame_shape), dtype=np.uint8)
     btn_t: list[float] = []
     btn_s: list[int] = []
     button = False
@@ -272,6 +292,8 @@ def run_episode(
             obs = task.observe(physics, rng)
             obs_t[k_obs] = t
             obs_arr[k_obs] = obs
+            if camera is not None:
+                frames[k_obs] = physics.episode["image"] = camera.render()
             k_obs += 1
         T_ref, w_ref = _references(policy, t, physics, obs)
         if human is not None:
@@ -345,6 +367,8 @@ def run_episode(
         "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
         "buttons": {"t": np.asarray(btn_t, dtype=float), "state": np.asarray(btn_s, dtype=np.int8)},
     }
+    if camera is not None:
+        streams["image"] = {"t": obs_t[:k_obs].copy(), "rgb": frames[:k_obs]}
     streams.update(policy.streams())  # the policy stack's base plans and residual outputs
     warnings = {
         str(mujoco.mjtWarning(i).name): int(data.warning[i].number)
@@ -373,6 +397,8 @@ def run_episode(
         "whole_episode_correction": bool(human is not None and human.mode == "whole-episode"),
         "corrections": list(human.corrections) if human is not None else [],
     }
+    if camera is not None:
+        meta["camera"] = {**camera.config.to_json(), "noise": camera.noise.to_json()}
     if cfg.faults is not None:
         meta["inject_faults"] = cfg.faults.to_spec()
         meta["injected_faults"] = dict(robot.fault_counts)

@@ -35,6 +35,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from crdagger.sim.camera import WristCameraConfig
 from crdagger.sim.robot import ServoConfig, SimRobot
 from crdagger.sim.scene import SceneSpec, build_model
 
@@ -135,6 +136,7 @@ class TaskConfig:
         obs_rate_hz: policy observation rate [Hz].
         n_test_cases: how many fixed test cases the task defines.
         test_seed: seed of the fixed test list.
+        camera: the wrist camera (intrinsics, mount, visual noise) rendered with ``--obs image``.
     """
 
     duration_s: float = 10.0
@@ -142,6 +144,7 @@ class TaskConfig:
     obs_rate_hz: float = 10.0
     n_test_cases: int = 20
     test_seed: int = 20250101
+    camera: WristCameraConfig = field(default_factory=WristCameraConfig)
 
     def __post_init__(self):
         for name in ("duration_s", "obs_rate_hz"):
@@ -152,6 +155,10 @@ class TaskConfig:
             raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
         if self.n_test_cases < 1:
             raise ValueError(f"n_test_cases must be >= 1, got {self.n_test_cases}")
+        if not isinstance(self.camera, WristCameraConfig):
+            raise ValueError(
+                f"camera must be a WristCameraConfig, got {type(self.camera).__name__}"
+            )
 
 
 @dataclass(frozen=True)
