@@ -72,8 +72,8 @@ at the point facing the big pulley. A loop hanging from the fingers was the firs
 the connect grasp the belt has no bending stiffness (above), so it hangs straight down and
 cannot be lowered over a pulley — the start on the board is the physical alternative.
 
-Expert and stand-in, measured (all 32 test cases, seed = case index; ``/tmp``-free:
-``run_episode(task, case, task.expert(case, rng(i), source, use_force), seed=i)``):
+Expert and stand-in, measured (all 32 test cases, case ``i`` run as
+``run_episode(task, case, task.expert(case, default_rng(i), source, use_force), seed=i)``):
 
 - Privileged expert 32/32; position-only stand-in (``source="observed"``,
   ``use_force=False``) 30/32. Both stand-in failures (cases 22, 29) reach ``tightened``, are
@@ -84,10 +84,13 @@ Expert and stand-in, measured (all 32 test cases, seed = case index; ``/tmp``-fr
 - The first version's stand-in failed 8/32, all by the belt stripped from the fingers at
   stage 1 — an artefact of its plan, not of perception: (a) it added the *big* groove's
   estimate (height bias σ 2.5 mm) to the pull along the board, so the belt was dragged into
-  the board or up under the small pulley's flange; (b) its lift from the board ran straight
-  to the slot at the slot's radius, inside the big pulley's flange, so the belt hanging below
-  the fingertip snagged the flange rim (the expert's one failure, case 25, and 3 stand-in
-  failures: the fingers pulled down past the hold at t ≈ 2.7 s). The plan now follows the
+  the board or up under the small pulley's flange (fixing only this: 29/32); (b) its lift
+  from the board ran straight to the slot at the slot's radius, inside the big pulley's
+  flange, so the belt hanging below the fingertip caught the big pulley (the expert's one
+  failure, case 25, and the other 3 stand-in failures, cases 11, 17, 25: the belt ~21° into
+  the big groove and the small pulley wrapped only ~37° when the pull passed the hold at
+  t ≈ 2.2-2.8 s; in the expert's case 25 the fingertip was then 40 mm from the big axis at
+  the top flange's height). The plan now follows the
   perception it would really have (pull: the small pulley's estimate and the tool's own
   height; slot: the big groove's estimate) and enters the slot from the side (below).
 - Neither failure mode of the paper shows: the height bias does not reach the slot. Over the
@@ -103,13 +106,16 @@ Expert and stand-in, measured (all 32 test cases, seed = case index; ``/tmp``-fr
   the groove centre, the belt still pulled into the groove); -8 mm succeeds on case 0 (the
   base lifts the fingertip to +3 mm) and fails on case 6 (fingertip held at -3.6 mm: the belt
   never wraps the small pulley); -12 mm fails both (case 0 slots, then the belt comes off
-  both pulleys). So the slot misses only ≥ ~8 mm too low, 3.2 σ of the 2.5 mm bias. Making the slot height-critical needs the held piece to bend stiffly (a
-  ``<pin>``-ned grasp, whose release is not a toggle), not a larger bias: open.
+  both pulleys). So the slot misses only ≥ ~8 mm too low, 3.2 σ of the 2.5 mm bias.
+  Making the slot height-critical needs the held piece to bend stiffly (a ``<pin>``-ned
+  grasp, whose release is not a toggle), not a larger bias: open.
 
 Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108):
 the grasped belt held still runs ~3.9 k physics steps/s inside the 500 Hz robot loop; a whole
 expert episode (7.7 s simulated, 15.3 k physics steps) takes 2.2-6 s wall, ~3 s typical
 (~5 k physics steps/s with the admittance loop, 2.5× real time).
+``crdagger collect --mode expert --task belt-assembly --episodes 10``: 10/10, 44 s for the
+10 episodes (56 s with start-up and tracking), other jobs running.
 
 The simulated human's cue (:class:`crdagger.human.cues.BeltCue`): lifts or lowers a belt held
 outside the slot's height and presses it toward the pulley. MEASURED: on case 8 with its
@@ -287,7 +293,9 @@ class BeltAssemblyTask(Task):
         "touches the flange feels it (an upward or downward force), which a force-aware policy reads "
         "as 'move along the pulley until the slot is found'. Belt slippage: the small pulley holds the "
         "belt under one 2 mm flange; pulled upward too far (the wrong way) the belt tilts over it and "
-        "slips off, which the growing belt tension announces before it happens."
+        "slips off, which the growing belt tension announces before it happens. "
+        "MEASURED here, neither happens at the 2.5 mm bias: the slot tolerates ~8 mm too low and "
+        "over 12 mm too high (the module docstring says why and what would change it)."
     )
     obs_fields: ClassVar[tuple[tuple[str, int], ...]] = (
         ("tool_pose9", 9),
