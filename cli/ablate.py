@@ -14,7 +14,7 @@ def ablate(
     name: Annotated[
         str | None,
         typer.Argument(
-            help="sampling | decomposition | update-method | policy-head | correction-method | batch-size | multi-batch | tracking | main-comparison (optional with --spec)."
+            help="sampling | decomposition | update-method | policy-head | correction-method | batch-size | multi-batch | tracking | main-comparison | correction-budget | base-quality (optional with --spec)."
         ),
     ] = None,
     task: Annotated[

@@ -5,7 +5,8 @@ run (created in the driver before any worker starts):
 
 * preparation jobs — ``collect`` (correction episodes from the base), ``labels`` (a labelled
   copy of a store: decomposition strategy + look-ahead; a copy, so variants that need different
-  labels never write into the same store), ``dagger`` (rounds of collection + training);
+  labels never write into the same store), ``dagger`` (rounds of collection + training),
+  ``train-base`` (a base from scratch on the first k demos: base-quality);
 * arm jobs — one per variant × seed (``train-eval``: train the variant, evaluate it;
   ``eval``: evaluate a model made earlier; ``dagger-eval``: run DAgger rounds, evaluate the
   last model) and the *matched base arm* per seed (``base-s<k>``).
@@ -53,6 +54,15 @@ The studies (variants; what is shared; what differs):
     evaluated under the law they were collected with, beside a base arm under that law.
 ``main-comparison``  the paper's Fig. "Results": {delta, takeover, offline} ×
     {compliant-residual, residual, retrain, finetune, finetune-kl}.
+``correction-budget``  10 / 20 / 30 / 50 / 100 correction episodes (``budgets``): one delta
+    store of the largest budget, a compliant residual per budget on its *first k* episodes
+    (``TrainRequest.max_episodes``: nested subsets, so the points are paired); the report adds
+    ``curve.png`` (Wilson bands) and the budget at which the gain reaches 80% of its largest.
+``base-quality``  bases trained on the first 20 / 50 / 150 of one demos store (``base_demos``;
+    the study base's architecture, ``retrain_epochs``), each with its own base arm, a delta
+    batch of ``episodes`` collected on it and a compliant residual over it; the report adds
+    the gain against base success and the base success below which the residual stops helping
+    (:mod:`crdagger.reports.ablation_curves`).
 
 The package, one module per part (a new study kind is a planner, perhaps a job kind, and its
 variant names in :func:`crdagger.studies.specs.study_variants`):
