@@ -79,6 +79,14 @@ def train(
         str | None,
         typer.Option(help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (default: the store's labels, else the estimated latency)."),
     ] = None,
+    no_base_action: Annotated[
+        bool,
+        typer.Option("--no-base-action", help="Residuals: the contact-blind arm, poses relative to the newest measured pose instead of the base's command (with --method residual: neither force nor the pose lag)."),
+    ] = False,
+    obs_force: Annotated[
+        bool,
+        typer.Option("--obs-force", help="base / retrain: add the contact-wrench window (32 samples, 8 ms apart) to every observation frame."),
+    ] = False,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Annotated[
         bool, typer.Option("--json", help="Print machine-readable output only.")
@@ -113,7 +121,17 @@ def train(
                 val_fraction=val_fraction,
                 num_threads=threads,
             )
-            options = residual_options(sampler, sampler_weight, sampler_window, strategy, head, lookahead_ms)
+            residual = method in ("compliant-residual", "residual")
+            if no_base_action and not residual:
+                fail(f"--no-base-action is a residual option; --method {method} has no base action input")
+            if obs_force and method not in ("base", "retrain"):
+                fail(f"--obs-force builds a new base network: use it with --method base or retrain, not {method}")
+            options = residual_options(sampler, sampler_weight, sampler_window, strategy, head, lookahead_ms, base_action=False if no_base_action else None)
+            model = {}
+            if obs_force:
+                from crdagger.policies.diffusion import FORCE_OBS
+
+                model = dict(FORCE_OBS)
             request = resolve_request(
                 method,
                 task=task,
@@ -122,7 +140,8 @@ def train(
                 out_dir=out,
                 fit=fit_cfg,
                 kl_weight=kl_weight,
-                options=options if method in ("compliant-residual", "residual") else None,
+                model=model,
+                options=options if residual else None,
             )
         result = _tracked_train(request, resume is not None, json, no_track)
     except MissingStepError as e:
@@ -149,7 +168,7 @@ def train(
     console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
 
 
-def residual_options(sampler=None, weight=None, window=None, strategy=None, head=None, lookahead_ms=None):
+def residual_options(sampler=None, weight=None, window=None, strategy=None, head=None, lookahead_ms=None, base_action=None):
     """Validated :class:`~crdagger.training.request.ResidualOptions` from the command line's
     values; ``None`` leaves a field at its default (raises ValueError naming a bad value)."""
     from crdagger.training.request import ResidualOptions
@@ -161,6 +180,7 @@ def residual_options(sampler=None, weight=None, window=None, strategy=None, head
         "strategy": strategy,
         "head": head,
         "lookahead_ms": lookahead_ms,
+        "base_action": base_action,
     }
     return ResidualOptions.from_dict({k: v for k, v in given.items() if v is not None})
 

@@ -13,6 +13,11 @@ Frame ``j`` of a plan is for time ``t_obs + (j + 1) * action_dt_s``, where ``t_o
 of the newest observation in the history (the same convention as the training labels,
 :mod:`crdagger.training.datasets`). Poses are absolute, world (task) frame, rotation
 re-orthonormalised from the predicted 6-D rotation.
+
+A base trained with ``--obs-force`` (``force_window > 0``) also needs the contact-wrench window
+with every observation, ``observe(obs, wrench)`` with ``wrench`` ``(force_window, 6)`` sampled
+every ``force_stride`` control ticks (the stack keeps that ring; see
+:mod:`crdagger.policies.diffusion`).
 """
 
 from __future__ import annotations
@@ -108,7 +113,19 @@ class BasePolicy:
 
     @property
     def obs_dim(self) -> int:
+        """Width of one frame the network sees (the task's observation, then any wrench
+        window)."""
         return self.model.config.obs_dim
+
+    @property
+    def force_window(self) -> int:
+        """Contact-wrench samples :meth:`observe` needs with each observation (0: none)."""
+        return self.model.config.force_window
+
+    @property
+    def force_stride(self) -> int:
+        """Control ticks between those samples."""
+        return self.model.config.force_stride
 
     @property
     def horizon(self) -> int:
@@ -136,9 +153,36 @@ class BasePolicy:
         self.history.reset()
         self._gen.manual_seed(self.seed)
 
-    def observe(self, obs: np.ndarray) -> np.ndarray:
-        """Push one observation ``(Do,)``; returns the stacked history ``(To, Do)``."""
-        return self.history.push(obs)
+    def observe(self, obs: np.ndarray, wrench: np.ndarray | None = None) -> np.ndarray:
+        """Push one observation (the task's, ``(Do - 6 W,)``) and, for a base with force input,
+        its wrench window ``wrench (W, 6)``, oldest first; returns the stacked history
+        ``(To, Do)``."""
+        return self.history.push(self.frame(obs, wrench))
+
+    def frame(self, obs: np.ndarray, wrench: np.ndarray | None = None) -> np.ndarray:
+        """One network input frame ``(Do,)``: the task observation, then the flattened wrench
+        window when the policy has one."""
+        W = self.force_window
+        if W == 0:
+            if wrench is not None:
+                raise ValueError("this base policy has no force input: pass no wrench window")
+            return obs
+        if wrench is None:
+            raise ValueError(f"this base policy sees force: pass the wrench window ({W}, 6)")
+        w = np.asarray(wrench, dtype=np.float32)
+        if w.shape != (W, 6):
+            raise ValueError(f"wrench window must be ({W}, 6), got {w.shape}")
+        if not np.isfinite(w).all():
+            # A dropped sensor packet: hold the last finite sample (as the residual runner),
+            # zeros before the first one; a NaN must not end the plan.
+            w = w.copy()
+            last = np.zeros(6, np.float32)
+            for i in range(W):
+                if np.isfinite(w[i]).all():
+                    last = w[i]
+                else:
+                    w[i] = last
+        return np.concatenate([np.asarray(obs, dtype=np.float32).ravel(), w.ravel()])
 
     # -- inference -----------------------------------------------------------------------------
     def _as_batch(self, obs_history: np.ndarray) -> tuple[torch.Tensor, bool]:

@@ -9,7 +9,17 @@ Actions in and out (``compute_loss``'s labels, ``sample``'s result) are absolute
 ``T_world_tcp`` as pose9 ``[x, y, z, r11..r13, r21..r23]`` (position [m] in the world/task frame +
 first two rows of R), ``Ta = 32`` frames ``action_dt_s = 0.1`` s apart: frame ``j`` is the pose for
 time ``t_obs + (j + 1) * 0.1`` s, where ``t_obs`` is the time of the newest observation frame.
-Position only: no force in or out.
+Position only: no force out; force in only with the wrench window (below).
+
+With ``force_window = W > 0`` (``crdagger train --method base --obs-force``, the paper's "base
+with force" baseline) every observation frame ends with the contact wrench window: the task's
+``obs_dim - 6 W`` values, then W samples of ``robot/wrench_contact`` [N, N·m] (wrist minus
+handle, TCP frame), ``force_stride`` control ticks apart, oldest first, flattened sample-major
+(``w0[0..5], w1[0..5], ...``), ending at the newest tick at or before the observation that is
+a multiple of ``force_stride`` -- the residual's force window
+(:class:`~crdagger.policies.residual.ResidualGeometry`). The training samples
+(:mod:`crdagger.training.datasets`) and the runtime (:class:`~crdagger.runtime.stack.PolicyStack`
+through :meth:`~crdagger.policies.base.BasePolicy.observe`) append it the same way.
 
 What the networks see is a configurable *representation* of them (``DiffusionConfig``;
 :func:`relative_layout` gives the one ``crdagger train`` uses): the denoiser predicts each pose
@@ -45,6 +55,7 @@ __all__ = [
     "DDIMSampler",
     "DiffusionConfig",
     "DiffusionPolicy",
+    "FORCE_OBS",
     "NoisyBatch",
     "cosine_betas",
     "relative_layout",
@@ -99,6 +110,10 @@ class DiffusionConfig:
         timestep_spacing: DDIM step spacing, ``"trailing"`` (start from pure noise at
             ``k = K - 1``) or ``"leading"`` (what checkpoints without this key sampled with);
             see :class:`DDIMSampler`.
+        force_window: contact-wrench samples ``W`` at the end of every observation frame
+            (module docstring; its ``6 W`` values are part of ``obs_dim``); 0 (checkpoints
+            without this key): none, position only.
+        force_stride: control ticks between the window's samples.
     """
 
     obs_dim: int
@@ -124,6 +139,8 @@ class DiffusionConfig:
     rot_half_range_floor: float = 0.0
     obs_rotations: tuple[int, ...] = ()
     timestep_spacing: str = "trailing"
+    force_window: int = 0
+    force_stride: int = 4
 
     def __post_init__(self) -> None:
         for name in ("obs_dim", "n_obs_steps", "horizon", "action_dim", "embed_dim"):
@@ -135,6 +152,13 @@ class DiffusionConfig:
             raise ValueError(f"n_action_steps must be in 1..horizon, got {self.n_action_steps}")
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise ValueError(f"horizon {self.horizon} must be divisible by 2**(len(down_dims)-1)")
+        if self.force_window < 0 or self.force_stride < 1:
+            raise ValueError("force_window must be >= 0 and force_stride >= 1")
+        if 6 * self.force_window >= self.obs_dim:
+            raise ValueError(
+                f"obs_dim {self.obs_dim} leaves no task observation before the "
+                f"{6 * self.force_window} wrench values of force_window {self.force_window}"
+            )
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError("num_inference_steps must be in 1..num_train_timesteps")
         # JSON round trips give lists; keep the dataclass hashable and comparable.
@@ -171,6 +195,12 @@ class DiffusionConfig:
                 raise ValueError(f"rel_positions entry {(i, g)} is outside obs_dim {self.obs_dim}")
 
     @property
+    def task_obs_dim(self) -> int:
+        """Width of the task's own observation (what ``task.observe`` returns): ``obs_dim``
+        less the wrench window."""
+        return self.obs_dim - 6 * self.force_window
+
+    @property
     def legacy(self) -> bool:
         """Absolute world-frame actions and observations (format-1 checkpoints)."""
         return (
@@ -197,6 +227,11 @@ class DiffusionConfig:
         # sampled with leading DDIM spacing, so they keep it (same actions as before).
         d = {"timestep_spacing": "leading", **d}
         return cls(**d)
+
+
+# The wrench window of ``--obs-force``: the compliant residual's (32 samples 4 ticks apart,
+# ~256 ms at 500 Hz), so base-with-force and the residual read the same sensor history.
+FORCE_OBS = {"force_window": 32, "force_stride": 4}
 
 
 def relative_layout(fields: Sequence[Sequence[Any]] | None) -> dict[str, Any]:

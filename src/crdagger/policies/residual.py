@@ -14,6 +14,21 @@ base command carry a filtered, low-bandwidth trace of the force (a tilt is a tor
 push). The paper's Residual had the same on its robot; removing it would remove the pose input
 the method needs. Results should be read as "no force sensor", not "no contact information".
 
+The contact-blind arm (``--method residual --no-base-action``, ``base_action=False``; the
+authors' ``online_correction_single_arm_no_base_action_no_force``) removes that trace too:
+
+- ``poses`` are the same P measured poses relative to the *newest measured pose* (pose9 of
+  ``inv(T_meas[now]) @ T_meas``): the newest is always the identity, the others the tool's
+  own motion over the last (P - 1) query periods. The base's command enters no input, so
+  neither does the lag behind it;
+- no ``wrench`` (it is built on ``use_force=False``);
+- ``embedding`` unchanged: the frozen base encoder on the 10 Hz observation history, the
+  same information the base itself plans from (so whatever the base can infer about contact
+  from its own observation, this arm can too; nothing more).
+
+Its output is still a delta on the base command (the labels are the same): it is applied to
+a command it does not see.
+
 Output: ``(B, H, 15)`` — H = 5 frames 20 ms apart of a 9-D delta pose (relative to the base
 command at the same time) and a 6-D target wrench; ``(B, H, 9)`` without force.
 
@@ -93,6 +108,10 @@ class ResidualConfig:
     """Width of the base policy's observation embedding."""
     use_force: bool = True
     """False is the paper's "Residual Policy" ablation: no force input, no wrench output."""
+    base_action: bool = True
+    """True: ``poses`` relative to the base's pose command (the paper's). False: relative to
+    the newest measured pose, the contact-blind arm (module docstring). Configs written
+    before this field load as True, which is what they used."""
     head: Head = "mlp"
     geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
     """Input and output sizes and timing (horizon, pose history, force window, strides)."""

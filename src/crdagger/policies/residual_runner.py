@@ -49,6 +49,7 @@ class ResidualRunner:
         self.info = info
         self.geometry: ResidualGeometry = model.config.geometry
         self.use_force = model.config.use_force
+        self.base_action = model.config.base_action
         self.lookahead_s = timing.lookahead_s
         self._gen = torch.Generator().manual_seed(seed)
 

@@ -52,6 +52,8 @@ class ResidualModel(Protocol):
     """A :class:`~crdagger.policies.residual.ResidualGeometry`."""
     lookahead_s: float
     use_force: bool
+    base_action: bool
+    """False: the pose input is relative to the newest measured pose, not the base command."""
 
     def predict(
         self, embedding: np.ndarray, poses9: np.ndarray, wrench: np.ndarray | None
@@ -110,6 +112,13 @@ class PolicyStack(Policy):
             self._res_delta = np.broadcast_to(np.eye(4), (g.horizon, 4, 4)).copy()
             self._res_wrench = np.zeros((g.horizon, 6))
         self._w_ref = np.zeros(6)
+        # A base with force input: its wrench window, filled with the wrench at the start (as
+        # the training samples repeat the episode's first row).
+        W = getattr(self.base, "force_window", 0)
+        self._base_wrench = None
+        if W:
+            self._base_wrench = np.zeros((W, 6))
+            self._base_wrench[:] = physics.robot.contact_wrench()
 
     def clear_commands(self) -> None:
         """Take-over: drop the buffered plan; the base re-plans when the human lets go."""
@@ -122,10 +131,14 @@ class PolicyStack(Policy):
 
     def act(self, t_s: float, physics, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         robot = physics.robot
+        bw = self._base_wrench
+        if bw is not None and self._tick % self.base.force_stride == 0:
+            bw[:-1] = bw[1:]
+            bw[-1] = robot.contact_wrench()
         if self._obs_seen is None or obs is not self._obs_seen:
             # A new observation (the runtime passes the same array between 10 Hz frames).
             self._obs_seen = obs
-            self._hist = self.base.observe(obs)
+            self._hist = self.base.observe(obs) if bw is None else self.base.observe(obs, bw)
             self._t_obs = t_s
             if self.residual is not None:
                 self._emb = self.base.encode(self._hist)
@@ -173,7 +186,10 @@ class PolicyStack(Policy):
     def _query(self, t_s: float, T_base: np.ndarray) -> None:
         r = self.residual
         g = r.geometry
-        T_inv = geometry.invert(T_base)
+        # The pose input's reference: the base command, or (the contact-blind arm) the
+        # newest measured pose, so the base command reaches no input.
+        T_ref = T_base if getattr(r, "base_action", True) else self._pose_ring[-1]
+        T_inv = geometry.invert(T_ref)
         idx = np.arange(g.pose_history) * g.pose_history_stride
         poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
         wrench = self._wrench_ring[:: g.wrench_stride][-g.force_window :] if r.use_force else None

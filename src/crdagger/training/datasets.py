@@ -18,6 +18,12 @@ The label pose comes from the 500 Hz ``robot`` stream, world frame (``T_world_tc
 
 Rollouts without a human (``none``) are never training data here.
 
+With ``SampleConfig.force_window = W > 0`` (a base with force input) each observation row gets
+the contact-wrench window appended, ``(Do + 6 W,)``: ``robot/wrench_contact`` at W rows
+``force_stride`` apart, oldest first, ending at the newest row at or before the observation
+that is a multiple of ``force_stride`` (rows before the episode's start repeat its first),
+as :class:`crdagger.runtime.stack.PolicyStack` keeps it (:func:`wrench_windows`).
+
 "Resampled" means the robot sample nearest in time (500 Hz: within 1 ms), so no rotation
 interpolation is needed. Lazy enough for thousands of episodes: each episode is read once
 (``obs`` and two columns of ``robot``: ``t`` and the label pose), and only what samples need is
@@ -53,6 +59,7 @@ __all__ = [
     "split_episodes",
     "store_identity",
     "training_episodes",
+    "wrench_windows",
 ]
 
 LABEL_COLUMNS = ("pose_ref", "pose_meas", "pose_cmd")
@@ -87,15 +94,33 @@ class SampleConfig:
         n_obs_steps: observation frames per sample ``To``.
         horizon: label poses per sample ``Ta``.
         action_dt_s: time between label poses [s].
+        force_window: contact-wrench samples appended to every observation row (0: none).
+        force_stride: robot rows (control ticks) between those samples.
     """
 
     n_obs_steps: int = 2
     horizon: int = 32
     action_dt_s: float = 0.1
+    force_window: int = 0
+    force_stride: int = 4
 
     def __post_init__(self) -> None:
         if self.n_obs_steps < 1 or self.horizon < 1 or not self.action_dt_s > 0:
             raise ValueError("n_obs_steps, horizon must be >= 1 and action_dt_s > 0")
+        if self.force_window < 0 or self.force_stride < 1:
+            raise ValueError("force_window must be >= 0 and force_stride >= 1")
+
+
+def wrench_windows(
+    t_obs: np.ndarray, t_rob: np.ndarray, wrench: np.ndarray, window: int, stride: int
+) -> np.ndarray:
+    """``(n_obs, 6 window)``: for each observation time the wrench rows ``stride`` apart,
+    oldest first, ending at the newest robot row at or before it that is a multiple of
+    ``stride`` (the stack samples its ring on those ticks), flattened sample-major."""
+    r = np.clip(np.searchsorted(t_rob, t_obs + 1e-9, side="right") - 1, 0, len(t_rob) - 1)
+    last = r - r % stride
+    rows = np.clip(last[:, None] - stride * np.arange(window)[::-1][None], 0, len(t_rob) - 1)
+    return np.asarray(wrench, dtype=np.float32)[rows].reshape(len(t_obs), 6 * window)
 
 
 @dataclass(frozen=True)
@@ -141,10 +166,14 @@ def _episode_arrays(
             f"episode {i} of {src.path} has no readable `obs` stream ({e}); the base policy "
             "trains on observations recorded at the policy rate"
         ) from None
-    r = src.read(i, "robot", ["t", item.label])
+    W = cfg.force_window
+    r = src.read(i, "robot", ["t", item.label] + (["wrench_contact"] if W else []))
     t_obs, obs = np.asarray(o["t"], dtype=np.float64), np.asarray(o["obs"], dtype=np.float32)
     t_rob, pose7 = np.asarray(r["t"], dtype=np.float64), np.asarray(r[item.label])
     n = len(t_obs)
+    if W and n and len(t_rob):
+        ww = wrench_windows(t_obs, t_rob, r["wrench_contact"], W, cfg.force_stride)
+        obs = np.concatenate([obs.reshape(n, -1), ww], axis=1)
     if n == 0 or len(t_rob) == 0:
         return (
             np.zeros((0, obs.shape[1] if obs.ndim == 2 else 0), np.float32),

@@ -6,7 +6,10 @@ workspace (latest stores of the kinds the method reads, the latest base model) a
 
 ``base``
     the diffusion policy from scratch on expert demos (``correction_mode`` expert), labels
-    ``pose_ref``.
+    ``pose_ref``. With ``model={"force_window": W, ...}`` (``--obs-force``): the base with
+    force input, each observation frame followed by the contact-wrench window
+    (:mod:`crdagger.policies.diffusion`); the checkpoint's ``obs_spec["wrench_window"]`` and
+    ``model_config`` record it.
 ``retrain``
     from scratch on demos + corrections: demo labels ``pose_ref``; correction episodes
     (delta / takeover / whole-episode) labelled with the *corrected robot pose* ``pose_meas``
@@ -308,8 +311,18 @@ def _diffusion_run(
         # The relative representation (tool-relative actions and observations) unless the
         # request overrides it; the layout comes from the recorded observation fields.
         fields = obs_spec_of(stores[0], 1)["fields"]
-        mcfg = DiffusionConfig(obs_dim=width, **{**relative_layout(fields), **request.model})
-    scfg = SampleConfig(mcfg.n_obs_steps, mcfg.horizon, mcfg.action_dt_s)
+        # A wrench window (--obs-force) follows the task's fields in every frame.
+        wrench_width = 6 * int(request.model.get("force_window", 0))
+        mcfg = DiffusionConfig(
+            obs_dim=width + wrench_width, **{**relative_layout(fields), **request.model}
+        )
+    scfg = SampleConfig(
+        mcfg.n_obs_steps,
+        mcfg.horizon,
+        mcfg.action_dt_s,
+        force_window=mcfg.force_window,
+        force_stride=mcfg.force_stride,
+    )
     train_ds = BaseDataset(train_items, scfg)
     val_ds = BaseDataset(val_items, scfg) if val_items else None
 
@@ -341,6 +354,17 @@ def _diffusion_run(
         ident["val_episodes"] = sorted(it.episode for it in val_items if it.source is s)
         data_ids.append(ident)
     obs_spec = obs_spec_of(stores[0], mcfg.n_obs_steps, _obs_rate_hz(stores[0]))
+    if mcfg.force_window:
+        # "width" stays the task's observation (what the runtime checks against the task);
+        # the network's frame appends this window (model_config.obs_dim = width + 6 W).
+        obs_spec["wrench_window"] = {
+            "source": "robot/wrench_contact",
+            "frame": "tcp",
+            "samples": mcfg.force_window,
+            "stride_ticks": mcfg.force_stride,
+            "width": 6 * mcfg.force_window,
+            "layout": "after the task fields, oldest sample first, [fx fy fz tx ty tz] each",
+        }
     action_spec = {
         "fields": [["tcp_pose9", 9]],
         "width": mcfg.action_dim,

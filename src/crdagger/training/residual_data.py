@@ -30,7 +30,7 @@ import torch
 from crdagger import geometry
 from crdagger.data.samplers import SamplerConfig, sample_weights
 from crdagger.policies.residual import ResidualGeometry
-from crdagger.training.datasets import training_episodes
+from crdagger.training.datasets import training_episodes, wrench_windows
 
 ROBOT_FIELDS = ("t", "pose_meas", "pose_ref", "wrench_contact")
 LABEL_FIELDS = ("delta_pose9", "wrench", "train")
@@ -170,7 +170,13 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
             j = np.clip(j, 0, len(obs["t"]) - 1)
             To = base.n_obs_steps
             h_rows = np.clip(j[:, None] - np.arange(To)[::-1][None], 0, None)
-            emb.append(base.encode(obs["obs"][h_rows].astype(np.float32)))
+            frames = np.asarray(obs["obs"], dtype=np.float32)
+            if getattr(base, "force_window", 0):  # a base with force input: its wrench window
+                ww = wrench_windows(
+                    obs["t"], rob["t"], rob["wrench_contact"], base.force_window, base.force_stride
+                )
+                frames = np.concatenate([frames.reshape(len(frames), -1), ww], axis=1)
+            emb.append(base.encode(frames[h_rows]))
             # Labels at the 5 frame times.
             a_rows = np.clip(
                 q[:, None] + rows_per_query * (np.arange(g.horizon)[None] + 1), 0, n - 1
