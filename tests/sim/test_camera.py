@@ -136,3 +136,30 @@ def test_image_episode_records_frames_at_the_obs_rate(gl, gear):
             assert img.streams[s][f].tobytes() == v.tobytes(), (s, f)
     assert img.meta["camera"]["width"] == 96 and "noise" in img.meta["camera"]
     assert img.to_episode().meta.extra["camera"]["noise"]["light_scale"] > 0
+
+
+def test_no_gl_is_a_clear_error_naming_mujoco_gl(tmp_path):
+    """Where MUJOCO_GL's library is missing (OSMesa here, unless installed), collect --obs image
+    stops before creating a store, naming MUJOCO_GL; no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "s.zarr"
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "CRDAGGER_HOME": str(tmp_path)}
+    env.pop("PYOPENGL_PLATFORM", None)
+    code = "from crdagger.cli.main import app; app()"
+    args = ["collect", "--mode", "expert", "--task", "gear-insert", "--episodes", "1"]
+    r = subprocess.run(
+        [sys.executable, "-c", code, *args, "--obs", "image", "--out", str(out), "--no-track"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if r.returncode == 0:
+        pytest.skip("OSMesa is installed here: no missing GL library to report")
+    flat = " ".join((r.stdout + r.stderr).split())
+    assert r.returncode == 2, flat
+    assert "MUJOCO_GL=osmesa" in flat and "--obs lowdim" in flat and "Traceback" not in flat
+    assert not out.exists()

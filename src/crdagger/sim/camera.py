@@ -169,7 +169,10 @@ class WristRenderer:
 
         user_chose = "MUJOCO_GL" in os.environ
         ensure_gl()
-        import mujoco
+        try:
+            import mujoco
+        except Exception as e:  # MuJoCo loads MUJOCO_GL's GL library on import
+            raise _no_gl(os.environ["MUJOCO_GL"], e, e) from e
 
         self._mj = mujoco
         self._gl = _make_gl_context(fallback=not user_chose)
@@ -273,12 +276,18 @@ def _make_gl_context(fallback: bool):
                 return GLContext(64, 64)
             except Exception as e:
                 err = e
-        raise RuntimeError(
-            f"the wrist camera needs an offscreen OpenGL context and none could be created with "
-            f"MUJOCO_GL={chosen} ({type(first).__name__}: {first}; last: {err}). Set MUJOCO_GL=egl "
-            "(a GPU or Mesa's EGL) or MUJOCO_GL=osmesa (apt-get install libosmesa6), or collect "
-            "with --obs lowdim"
-        ) from err
+        raise _no_gl(chosen, first, err) from err
+
+
+def _no_gl(chosen: str, first: Exception, last: Exception) -> RuntimeError:
+    why = f"{type(first).__name__}: {first}"
+    if last is not first:
+        why += f"; OSMesa fallback: {type(last).__name__}: {last}"
+    return RuntimeError(
+        f"the wrist camera needs an offscreen OpenGL context and none could be created with "
+        f"MUJOCO_GL={chosen} ({why}). Set MUJOCO_GL=egl (a GPU or Mesa's EGL) or "
+        "MUJOCO_GL=osmesa (apt-get install libosmesa6), or collect with --obs lowdim"
+    )
 
 
 _RENDERER: WristRenderer | None = None
