@@ -174,3 +174,26 @@ def test_obs_force_with_a_finetune_method_is_a_clear_error(force_base):
     r = runner.invoke(app, ["train", "--method", "finetune", "--obs-force", "--task", TASK])
     assert r.exit_code == 2
     assert "--obs-force builds a new base network" in " ".join(r.output.split())
+
+
+def test_a_blind_residual_over_the_force_base_collects_trains_and_evaluates(force_base):
+    """Delta corrections on the force base, the contact-blind residual trained on them over it
+    (its embeddings need the same wrench window), and ``crdagger eval`` of the pair."""
+    home, _, ckpt = force_base
+    corr = home / "corrections.zarr"
+    _ok(
+        ["collect", "--mode", "delta", "--task", TASK, "--policy", ckpt, "--episodes", "2"]
+        + ["--whole-episode", "2", "--out", str(corr), "--no-track"]
+    )
+    r = _ok(
+        ["train", "--method", "residual", "--no-base-action", "--task", TASK, "--base", ckpt]
+        + ["--data", str(corr), "--lookahead-ms", "20", "--max-steps", "2"]
+        + ["--batch-size", "16", "--threads", "1", "--no-track", "--json"]
+    )
+    res = json.loads(r.stdout)["checkpoint"]
+    assert read_checkpoint(res).model_config["base_action"] is False
+    r = _ok(
+        ["eval", "--task", TASK, "--policy", ckpt, "--residual", res, "--episodes", "1"]
+        + ["--workers", "1", "--no-base-arm", "--no-track", "--json"]
+    )
+    assert json.loads(r.stdout)
