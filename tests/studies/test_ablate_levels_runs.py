@@ -79,3 +79,17 @@ def test_base_quality_trains_a_base_per_level_and_a_residual_over_each(home):
         "demos-1": "base-demos-1",
         "demos-2": "base-demos-2",
     }
+
+
+def test_a_store_smaller_than_the_largest_budget_fails_that_arm_by_name(home):
+    from crdagger import workspace
+
+    store = workspace.latest_store("gear-insert", "corrections")  # the fixture's 3 episodes
+    res = run_ablation(
+        tiny("correction-budget", budgets=[2, 5], corrections=str(store)),
+        get_tracker(no_track=True),
+    )
+    assert set(res.failed) == {"5-episodes-s0"}  # the budgets it holds still ran
+    msg = " ".join(res.failed["5-episodes-s0"].split())
+    assert "hold 3 episode(s), fewer than the 5 this arm trains on" in msg
+    assert list(res.summary["arm"]) == ["base", "2-episodes"]
