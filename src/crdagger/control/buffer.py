@@ -75,14 +75,19 @@ class TimedPoseBuffer:
         if k == len(self._t):
             return self._T[-1].copy()
         t0, t1 = self._t[k - 1], self._t[k]
-        s = (t - t0) / (t1 - t0)
-        T0, T1 = self._T[k - 1], self._T[k]
-        out = _EYE4.copy()  # read every control tick: plain floats where numpy is overhead
-        p0, p1, r = T0[:3, 3].tolist(), T1[:3, 3].tolist(), 1.0 - s
-        out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
-        w = log_so3(T0[:3, :3].T @ T1[:3, :3]).tolist()
-        out[:3, :3] = T0[:3, :3] @ exp_so3((s * w[0], s * w[1], s * w[2]))
-        return out
+        return interpolate_pose(self._T[k - 1], self._T[k], (t - t0) / (t1 - t0))
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
+    """``(4, 4)`` pose a fraction ``s`` of the way from ``T0`` to ``T1``: linear in position,
+    geodesic in rotation (a new array). Read every control tick (the buffer, the residual's
+    frames), so 3-vectors are plain floats; the matrix products stay numpy's."""
+    out = _EYE4.copy()
+    p0, p1, r = T0[:3, 3].tolist(), T1[:3, 3].tolist(), 1.0 - s
+    out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
+    w = log_so3(T0[:3, :3].T @ T1[:3, :3]).tolist()
+    out[:3, :3] = T0[:3, :3] @ exp_so3((s * w[0], s * w[1], s * w[2]))
+    return out
 
 
 def lookahead_delta(

@@ -28,6 +28,7 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control import TimedPoseBuffer
+from crdagger.control.buffer import interpolate_pose
 from crdagger.sim.tasks.base import Policy
 
 
@@ -177,7 +178,7 @@ class PolicyStack(Policy):
         D = (
             self._res_delta[i0]
             if a == 0.0 or i0 == i1
-            else _blend(self._res_delta[i0], self._res_delta[i1], a)
+            else interpolate_pose(self._res_delta[i0], self._res_delta[i1], a)
         )
         w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
         self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
@@ -220,12 +221,3 @@ class PolicyStack(Policy):
                 "action": np.stack([r[1] for r in self.residual_log]).astype(np.float32),
             }
         return out
-
-
-def _blend(A: np.ndarray, B: np.ndarray, a: float) -> np.ndarray:
-    from crdagger.control.so3 import exp_so3, log_so3
-
-    out = np.eye(4)
-    out[:3, 3] = (1 - a) * A[:3, 3] + a * B[:3, 3]
-    out[:3, :3] = A[:3, :3] @ exp_so3(a * log_so3(A[:3, :3].T @ B[:3, :3]))
-    return out
