@@ -290,15 +290,16 @@ def _no_gl(chosen: str, first: Exception, last: Exception) -> RuntimeError:
     )
 
 
-_RENDERER: WristRenderer | None = None
+_RENDERER: tuple[int, WristRenderer] | None = None
 
 
 def get_renderer() -> WristRenderer:
-    """The process's renderer, created on first use (a GL context costs tens of ms)."""
+    """The process's renderer, created on first use (a GL context costs tens of ms). A forked
+    child makes its own: a GL context does not survive ``fork``."""
     global _RENDERER
-    if _RENDERER is None:
-        _RENDERER = WristRenderer()
-    return _RENDERER
+    if _RENDERER is None or _RENDERER[0] != os.getpid():
+        _RENDERER = (os.getpid(), WristRenderer())
+    return _RENDERER[1]
 
 
 class WristCamera:
