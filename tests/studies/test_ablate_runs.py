@@ -201,6 +201,7 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
         "retrain",
         "finetune",
         "finetune-kl",
+        "residual-no-base-action",
     ]
     per = res.per_seed
     assert (per.groupby("arm")["n"].first() == 1).all()
@@ -209,8 +210,10 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     lines = analysis_script("residual_on_axis.py", res.directory)
     assert [line.split()[0] for line in lines] == [
         "compliant-residual-s0",
+        "residual-no-base-action-s0",
         "residual-s0",
         "compliant-residual",
+        "residual-no-base-action",
         "residual",
     ]
     lines = analysis_script("force_sensitivity.py", res.directory)

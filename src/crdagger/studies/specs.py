@@ -71,6 +71,11 @@ EXECUTORS = ("local", "ray")
 # :mod:`crdagger.studies.ablate.plans` say what each one runs).
 CORRECTION_METHODS = ("delta", "takeover", "offline")
 UPDATE_METHODS = ("compliant-residual", "residual", "retrain", "finetune", "finetune-kl")
+# Update-method arms that are a method with one residual option set: variant -> (method,
+# options). The contact-blind residual (issue 13): no force and no base command in its input.
+UPDATE_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "residual-no-base-action": ("residual", {"base_action": False}),
+}
 TRACKING_VARIANTS = {
     "eq1": ("eq1", 0.0),
     "eq1-lookahead": ("eq1", "auto"),
@@ -104,7 +109,7 @@ def study_variants(
     return {
         "sampling": tuple(SAMPLER_KINDS),
         "decomposition": ("zero-label", "whole-episode"),
-        "update-method": UPDATE_METHODS,
+        "update-method": (*UPDATE_METHODS, *UPDATE_VARIANTS),
         "policy-head": tuple(HEADS),
         "correction-method": CORRECTION_METHODS,
         "batch-size": ("one-batch", "small-batches"),

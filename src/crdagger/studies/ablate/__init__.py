@@ -28,7 +28,8 @@ The studies (variants; what is shared; what differs):
 ``decomposition``  zero-label / whole-episode — the same store labelled both ways; it must hold
     whole-episode episodes (a collected batch gets 30%, the paper's 15 of 50).
 ``update-method``  compliant-residual, residual, retrain (demos + corrections, from scratch, the
-    base's architecture), finetune, finetune-kl — one store.
+    base's architecture), finetune, finetune-kl, residual-no-base-action (the residual without
+    force and without the base command in its pose input) — one store.
 ``policy-head``  mlp / gaussian / flow heads of the compliant residual — one store.
 ``correction-method``  delta / takeover / offline (observe-then-collect) — each arm collects its
     own batch from the same base, then trains the compliant residual. Offline demos are fresh

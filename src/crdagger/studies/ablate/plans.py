@@ -22,6 +22,7 @@ from crdagger.studies.specs import (
     CORRECTION_METHODS,
     TRACKING_VARIANTS,
     UPDATE_METHODS,
+    UPDATE_VARIANTS,
     AblationConfig,
     base_quality_variant,
     budget_variant,
@@ -324,12 +325,16 @@ def plan_decomposition(cfg: AblationConfig, ctx: StudyContext, seeds: list[int])
 
 
 def plan_update_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
-    """compliant-residual / residual / retrain / finetune / finetune-kl on one store."""
+    """compliant-residual / residual / retrain / finetune / finetune-kl, and the contact-blind
+    residual-no-base-action (``residual`` with ``base_action = False``), on one store."""
     st = _strategy(cfg, ctx.task)
     lab = f"labels-{st}"
-    return _shared_store_plan(
-        cfg, ctx, seeds, [st], lambda v, s: _train_arm(v, s, v, lab, ctx, residual_options(st, lab))
-    )
+
+    def arm(v: str, s: int) -> Job:
+        method, varied = UPDATE_VARIANTS.get(v, (v, {}))
+        return _train_arm(v, s, method, lab, ctx, {**residual_options(st, lab), **varied})
+
+    return _shared_store_plan(cfg, ctx, seeds, [st], arm)
 
 
 def plan_policy_head(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
