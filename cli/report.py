@@ -348,7 +348,7 @@ def ablation_cmd(
     each arm vs its matched base (or --against ARM) on the same rollouts — difference,
     bootstrap 95% CI, wins/losses, McNemar p."""
     from crdagger.reports.ablation import paired_comparison
-    from crdagger.studies.ablate import arm_evals, latest_state, report_dir
+    from crdagger.studies.ablate import arm_evals, latest_state, level_arms, report_dir
     from crdagger.studies.specs import STUDIES
 
     if study not in STUDIES:
@@ -388,6 +388,12 @@ def ablation_cmd(
         against,
         title=f"ablation {study} on {t}: paired on the same rollouts",
     )
+    levels = level_arms(states[0].config)
+    if levels and against is None:  # correction-budget / base-quality: the paired curve
+        from crdagger.reports.ablation_curves import paired_curve
+
+        rep.tables["curve"], findings = paired_curve(study, rep.tables["paired"], levels)
+        rep.summary["findings"] = findings
     _finish(
         rep,
         t,

@@ -90,3 +90,41 @@ def test_base_quality_curve_reads_each_levels_own_base():
     curve, findings, _ = level_curve("base-quality", s[s["arm"] != "demos-2"], ARMS)
     assert list(curve["demos"]) == [1] and findings["helps_from_base_success"] is None
     assert math.isnan(curve["gain"].iloc[0]) is False
+
+
+def test_the_paired_curve_reads_the_paired_differences_and_their_bootstrap_intervals():
+    from crdagger.reports.ablation_curves import paired_curve
+
+    paired = pd.DataFrame(
+        [
+            {
+                "arm": "demos-1",
+                "reference": "base-demos-1",
+                "pairs": 10,
+                "rate": 0.1,
+                "reference_rate": 0.1,
+                "difference": 0.0,
+                "ci_low": -0.1,
+                "ci_high": 0.1,
+            },
+            {
+                "arm": "demos-2",
+                "reference": "base-demos-2",
+                "pairs": 10,
+                "rate": 0.7,
+                "reference_rate": 0.3,
+                "difference": 0.4,
+                "ci_low": 0.1,
+                "ci_high": 0.6,
+            },
+        ]
+    )
+    curve, findings = paired_curve(
+        "base-quality", paired, {1: "demos-1", 2: "demos-2", 3: "demos-3"}
+    )
+    assert list(curve["demos"]) == [1, 2]  # a level without a row is left out
+    assert list(curve["gain_ci_low"]) == [-0.1, 0.1] and list(curve["base_rate"]) == [0.1, 0.3]
+    assert findings == {"helps_from_base_success": 0.3, "shown_to_help_from_base_success": 0.3}
+    paired["arm"] = ["1-episodes", "2-episodes"]
+    curve, findings = paired_curve("correction-budget", paired, {1: "1-episodes", 2: "2-episodes"})
+    assert findings == {"max_gain": 0.4, "budget_at_80pct_of_max_gain": 2}

@@ -21,12 +21,15 @@ def _episodes(model: str) -> list[list[int]]:
     return [list(d["episodes"]) for d in read_checkpoint(model).data]
 
 
-def _paired(study: str) -> dict:
+def _paired(study: str, findings: set[str]) -> dict:
+    """The paired report's arms; it also gives the curve on the paired differences."""
     from crdagger.cli.main import app
 
     out = CliRunner().invoke(app, ["report", "ablation", study, "--json", "--no-track"])
     assert out.exit_code == 0, out.output
-    return json.loads(out.output)["arms"]
+    doc = json.loads(out.output)
+    assert set(doc["findings"]) == findings and "curve.csv" in doc["files"]
+    return doc["arms"]
 
 
 def test_correction_budget_trains_each_budget_on_a_prefix_of_one_store(home):
@@ -43,7 +46,7 @@ def test_correction_budget_trains_each_budget_on_a_prefix_of_one_store(home):
     curve = (res.report_dir / "curve.csv").read_text().splitlines()
     assert curve[0].startswith("budget,") and len(curve) == 3
     assert (res.report_dir / "curve.png").stat().st_size > 0
-    arms = _paired("correction-budget")
+    arms = _paired("correction-budget", {"max_gain", "budget_at_80pct_of_max_gain"})
     assert set(arms) == {"1-episodes", "2-episodes"}
     assert all(a["reference"] == "base" and a["pairs"] == 1 for a in arms.values())
 
@@ -74,7 +77,7 @@ def test_base_quality_trains_a_base_per_level_and_a_residual_over_each(home):
         "shown_to_help_from_base_success",
     }
     assert (res.report_dir / "curve.png").stat().st_size > 0
-    arms = _paired("base-quality")
+    arms = _paired("base-quality", set(meta["findings"]))
     assert {a: v["reference"] for a, v in arms.items()} == {
         "demos-1": "base-demos-1",
         "demos-2": "base-demos-2",

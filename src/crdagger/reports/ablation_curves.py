@@ -29,6 +29,7 @@ __all__ = [
     "gain_ci",
     "help_threshold",
     "level_curve",
+    "paired_curve",
 ]
 
 LEVEL_STUDIES = ("correction-budget", "base-quality")
@@ -131,24 +132,59 @@ def level_curve(study: str, summary: pd.DataFrame, arms: dict[int, str], title: 
                 "gain_ci_high": ghi,
             }
         )
-    curve = pd.DataFrame(rows, columns=None if rows else [key, "rate", "base_rate", "gain"])
-    if study == "correction-budget":
+    curve = pd.DataFrame(rows, columns=None if rows else _EMPTY[key])
+    fig = (_plot_budget if key == "budget" else _plot_base_quality)(curve, title)
+    return curve, _findings(key, curve), fig
+
+
+_EMPTY = {k: [k, "rate", "base_rate", "gain", "gain_ci_low"] for k in ("budget", "demos")}
+
+
+def _findings(key: str, curve: pd.DataFrame) -> dict[str, Any]:
+    if key == "budget":
         gains = list(curve["gain"])
-        findings = {
+        return {
             "max_gain": max(gains) if gains else None,
             "budget_at_80pct_of_max_gain": budget_at_fraction(list(curve[key]), gains),
         }
-        fig = _plot_budget(curve, title)
-    else:
-        b = list(curve["base_rate"])
-        findings = {
-            "helps_from_base_success": help_threshold(b, list(curve["gain"])),
-            "shown_to_help_from_base_success": help_threshold(
-                b, list(curve.get("gain_ci_low", []))
-            ),
-        }
-        fig = _plot_base_quality(curve, title)
-    return curve, findings, fig
+    b = list(curve["base_rate"])
+    return {
+        "helps_from_base_success": help_threshold(b, list(curve["gain"])),
+        "shown_to_help_from_base_success": help_threshold(b, list(curve["gain_ci_low"])),
+    }
+
+
+def paired_curve(
+    study: str, paired: pd.DataFrame, arms: dict[int, str]
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """``(curve, findings)`` as :func:`level_curve`'s, from the ``paired`` table of
+    :func:`crdagger.reports.ablation.paired_comparison`: each gain is the paired difference
+    on the same rollouts with its bootstrap 95% interval (narrower than Newcombe's)."""
+    if study not in LEVEL_STUDIES:
+        raise ValueError(
+            f"{study} has no level curve; studies with one: {', '.join(LEVEL_STUDIES)}"
+        )
+    key = "budget" if study == "correction-budget" else "demos"
+    rows = []
+    for level, name in arms.items():
+        r = _row(paired, name)
+        if r is None:
+            continue
+        rows.append(
+            {
+                key: level,
+                "arm": name,
+                "reference": r["reference"],
+                "pairs": r["pairs"],
+                "rate": r["rate"],
+                "base_rate": r["reference_rate"],
+                "gain": r["difference"],
+                "gain_ci_low": r["ci_low"],
+                "gain_ci_high": r["ci_high"],
+            }
+        )
+    curve = pd.DataFrame(rows, columns=None if rows else _EMPTY[key])
+    return curve, _findings(key, curve)
 
 
 def _band(ax, x, lo, hi, **kw) -> None:

@@ -80,6 +80,7 @@ from crdagger.studies.ablate.driver import (
     AblationState,
     arm_evals,
     latest_state,
+    level_arms,
     report_dir,
     run_ablation,
 )
@@ -96,6 +97,7 @@ __all__ = [
     "StudyContext",
     "arm_evals",
     "latest_state",
+    "level_arms",
     "plan_jobs",
     "report_dir",
     "resolve_context",

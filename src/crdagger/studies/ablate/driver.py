@@ -28,6 +28,7 @@ __all__ = [
     "AblationState",
     "arm_evals",
     "latest_state",
+    "level_arms",
     "report_dir",
     "run_ablation",
 ]
@@ -57,8 +58,8 @@ def arm_evals(state: AblationState) -> list:
             seed = int(m.group(1)) if m else 0
         out.append(ArmEval(o["arm"], int(seed), o["eval_store"], o.get("matched")))
     c = state.config
-    levels = {"correction-budget": c.get("budgets"), "base-quality": c.get("base_demos")}
-    order = study_variants(c["study"], c.get("rounds", 3), levels.get(c["study"]))
+    levels = level_arms(c)
+    order = tuple(levels.values()) if levels else study_variants(c["study"], c.get("rounds", 3))
     return sorted(
         out,
         key=lambda a: (
@@ -68,6 +69,24 @@ def arm_evals(state: AblationState) -> list:
             a.seed,
         ),
     )
+
+
+def _config(config: dict) -> AblationConfig:
+    """A recorded ``state.json`` config as an :class:`AblationConfig` (only the study's keys)."""
+    known = {f.name for f in fields(AblationConfig)}
+    return AblationConfig(**{k: v for k, v in config.items() if k in known})
+
+
+def level_arms(config: dict) -> dict[int, str] | None:
+    """correction-budget / base-quality: level (budget, demo count) -> its arm, in curve
+    order, from a recorded config; None for the other studies."""
+    if config.get("study") not in ("correction-budget", "base-quality"):
+        return None
+    cfg = _config(config)
+    levels = cfg.levels()
+    if levels is None:
+        return None
+    return dict(zip(levels, study_variants(cfg.study, cfg.rounds, levels), strict=True))
 
 
 def _states_dir() -> Path:
@@ -282,12 +301,10 @@ def _level_curve(cfg: AblationConfig, summary, out_dir: Path, files: dict) -> di
     """correction-budget / base-quality: ``curve.csv``, ``curve.png``; returns the findings."""
     from crdagger.reports.ablation_curves import level_curve
 
-    levels = cfg.levels()
-    names = study_variants(cfg.study, cfg.rounds, levels)
     curve, findings, fig = level_curve(
         cfg.study,
         summary,
-        dict(zip(levels, names, strict=True)),
+        level_arms(cfg.identity()),
         title=f"ablation {cfg.study} on {cfg.task}: {cfg.seeds} seed(s), pooled",
     )
     curve.to_csv(out_dir / "curve.csv", index=False)
