@@ -35,8 +35,18 @@ def test_doc_snippet_reads_the_store(make_store):
     assert ns["delta"].shape == (1001, 9)
 
 
-def test_every_documented_field_exists_with_its_dtype(make_store):
-    store = make_store(1, obs_width=3, with_residual=True)
+def test_every_documented_field_exists_with_its_dtype(tmp_path):
+    from crdagger.data.episode import Episode
+    from crdagger.data.store import EpisodeStore
+
+    # every optional stream present, the wrist camera's frames included
+    ep = synthetic_episode(seed=0, obs_width=3, with_residual=True)
+    t = ep.streams["obs"]["t"]
+    rgb = np.random.default_rng(0).integers(0, 256, (len(t), 8, 8, 3), dtype=np.uint8)
+    ep = Episode(meta=ep.meta, streams={**ep.streams, "image": {"t": t, "rgb": rgb}})
+    store = EpisodeStore.create(tmp_path / "s.zarr", task="synthetic")
+    with store.writer() as w:
+        w.append(ep)
     doc = DOC.read_text()
     section = doc.split("### Streams", 1)[1].split("### Episode metadata", 1)[0]
     root = zarr.open_group(str(store.path), mode="r")
@@ -51,12 +61,14 @@ def test_every_documented_field_exists_with_its_dtype(make_store):
         arr = ep[f"{stream}/{cells[3]}"]
         assert str(arr.dtype) == cells[4], (stream, cells[3])
         shape = (
-            tuple(int(x) for x in re.findall(r"\d+", cells[5]))
-            if "obs_width" not in cells[5]
-            else (3,)
+            (3,)
+            if "obs_width" in cells[5]
+            else (8, 8, 3)
+            if "image_shape" in cells[5]
+            else tuple(int(x) for x in re.findall(r"\d+", cells[5]))
         )
         assert arr.shape[1:] == shape, (stream, cells[3], arr.shape)
         assert ep[f"{stream}/t"].dtype == np.float64
         checked += 1
-    assert checked == 12
+    assert checked == 13
     assert root.attrs["streams"]["robot"]["fields"]["pose_meas"]["row_shape"] == [7]
