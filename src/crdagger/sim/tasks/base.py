@@ -161,6 +161,25 @@ class TaskConfig:
             )
 
 
+@dataclass
+class PerceptionNoise:
+    """The policies' perception model, std devs [m, rad]: a per-episode bias of the estimated
+    object pose (``bias_*``: the error a position-only policy cannot see), per-frame noise
+    (``frame_*``) and the tool pose's own noise. Each task subclasses it with its defaults (and
+    any fields of its own); every field must be finite and >= 0."""
+
+    bias_xy_m: float = 0.001
+    bias_z_m: float = 0.0005
+    frame_m: float = 0.0005
+    tool_pos_m: float = 0.0001
+    tool_rot_rad: float = 0.001
+
+    def __post_init__(self):
+        for k, v in vars(self).items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be >= 0, got {v}")
+
+
 @dataclass(frozen=True)
 class TrainingDefaults:
     """The sizes a task's policies are trained with unless a spec or a flag says otherwise

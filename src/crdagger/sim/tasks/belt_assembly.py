@@ -143,6 +143,7 @@ from crdagger.sim.tasks import _script
 from crdagger.sim.tasks.base import (
     Case,
     EstimateSource,
+    PerceptionNoise,
     Policy,
     StageHistory,
     Task,
@@ -212,19 +213,10 @@ class BeltCase(Case):
 
 
 @dataclass
-class BeltNoise:
-    """Perception model (std devs) [m, rad]."""
+class BeltNoise(PerceptionNoise):
+    """The belt's perception model (std devs) [m, rad]: a larger height bias than the gear's."""
 
-    bias_xy_m: float = 0.001
     bias_z_m: float = 0.0025
-    frame_m: float = 0.0005
-    tool_pos_m: float = 0.0001
-    tool_rot_rad: float = 0.001
-
-    def __post_init__(self):
-        for k, v in vars(self).items():
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{k} must be >= 0, got {v}")
 
 
 def _gripper_tool() -> ToolSpec:

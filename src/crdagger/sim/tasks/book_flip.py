@@ -63,6 +63,7 @@ from crdagger.sim.tasks import _script
 from crdagger.sim.tasks.base import (
     Case,
     EstimateSource,
+    PerceptionNoise,
     Policy,
     StageHistory,
     Task,
@@ -142,21 +143,14 @@ class BookCase(Case):
 
 
 @dataclass
-class BookNoise:
-    """Perception model (std devs) [m, rad]."""
+class BookNoise(PerceptionNoise):
+    """The book's perception model (std devs) [m, rad]: larger biases, and rotation terms."""
 
     bias_xy_m: float = 0.003
     bias_z_m: float = 0.006
     bias_rot_rad: float = math.radians(1.0)
     frame_m: float = 0.001
     frame_rot_rad: float = math.radians(0.5)
-    tool_pos_m: float = 0.0001
-    tool_rot_rad: float = 0.001
-
-    def __post_init__(self):
-        for k, v in vars(self).items():
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{k} must be >= 0, got {v}")
 
 
 def _book_mesh(name: str, b: BookSpec) -> str:

@@ -38,6 +38,7 @@ from crdagger.sim.tasks import _script
 from crdagger.sim.tasks.base import (
     Case,
     EstimateSource,
+    PerceptionNoise,
     Policy,
     StageHistory,
     Task,
@@ -73,19 +74,8 @@ class GearCase(Case):
 
 
 @dataclass
-class GearNoise:
-    """Perception model (std devs) [m, rad]."""
-
-    bias_xy_m: float = 0.001
-    bias_z_m: float = 0.0005
-    frame_m: float = 0.0005
-    tool_pos_m: float = 0.0001
-    tool_rot_rad: float = 0.001
-
-    def __post_init__(self):
-        for k, v in vars(self).items():
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{k} must be >= 0, got {v}")
+class GearNoise(PerceptionNoise):
+    """The gear's perception model: :class:`PerceptionNoise`'s defaults."""
 
 
 def _axis_mesh_xml(n: int = 32) -> str:
