@@ -88,6 +88,15 @@ def _row(summary: pd.DataFrame, arm: str) -> dict[str, Any] | None:
     return rows[0] if rows else None
 
 
+def _level_key(study: str) -> str:
+    """The column a study's levels go in: ``budget`` (correction episodes) or ``demos``."""
+    if study not in LEVEL_STUDIES:
+        raise ValueError(
+            f"{study} has no level curve; studies with one: {', '.join(LEVEL_STUDIES)}"
+        )
+    return "budget" if study == "correction-budget" else "demos"
+
+
 def level_curve(study: str, summary: pd.DataFrame, arms: dict[int, str], title: str = ""):
     """``(curve, findings, figure)`` of a correction-budget or base-quality summary;
     ``arms``: level (budget or demo count) -> the arm's name, in curve order.
@@ -98,11 +107,7 @@ def level_curve(study: str, summary: pd.DataFrame, arms: dict[int, str], title: 
     ``gain_ci_high``. ``findings``: correction-budget: ``max_gain`` and
     ``budget_at_80pct_of_max_gain``; base-quality: ``helps_from_base_success`` (point gains)
     and ``shown_to_help_from_base_success`` (gains whose 95% interval excludes 0)."""
-    if study not in LEVEL_STUDIES:
-        raise ValueError(
-            f"{study} has no level curve; studies with one: {', '.join(LEVEL_STUDIES)}"
-        )
-    key = "budget" if study == "correction-budget" else "demos"
+    key = _level_key(study)
     rows = []
     for level, name in arms.items():
         arm = _row(summary, name)
@@ -160,11 +165,7 @@ def paired_curve(
     """``(curve, findings)`` as :func:`level_curve`'s, from the ``paired`` table of
     :func:`crdagger.reports.ablation.paired_comparison`: each gain is the paired difference
     on the same rollouts with its bootstrap 95% interval (narrower than Newcombe's)."""
-    if study not in LEVEL_STUDIES:
-        raise ValueError(
-            f"{study} has no level curve; studies with one: {', '.join(LEVEL_STUDIES)}"
-        )
-    key = "budget" if study == "correction-budget" else "demos"
+    key = _level_key(study)
     rows = []
     for level, name in arms.items():
         r = _row(paired, name)
