@@ -20,8 +20,10 @@ Light rendering (DESIGN.md §8): shadows and reflections off, no multisampling (
 
 from __future__ import annotations
 
+import gc
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -172,7 +174,7 @@ class WristRenderer:
         try:
             import mujoco
         except Exception as e:  # MuJoCo loads MUJOCO_GL's GL library on import
-            raise _no_gl(os.environ["MUJOCO_GL"], e, e) from e
+            raise _no_gl(os.environ["MUJOCO_GL"], f"{type(e).__name__}: {e}") from None
 
         self._mj = mujoco
         self._gl = _make_gl_context(fallback=not user_chose)
@@ -265,29 +267,43 @@ def _make_gl_context(fallback: bool):
     from mujoco.rendering.classic import gl_context
 
     chosen = os.environ.get("MUJOCO_GL", "egl").lower()
-    try:
-        return gl_context.GLContext(64, 64)
-    except Exception as first:
-        err: Exception = first
-        if chosen == "egl" and fallback:
-            try:
-                from mujoco.osmesa import GLContext
+    ctx, first = _try_context(gl_context.GLContext)
+    if ctx is not None:
+        return ctx
+    last = first
+    if chosen == "egl" and fallback:
+        from mujoco.osmesa import GLContext
 
-                return GLContext(64, 64)
-            except Exception as e:
-                err = e
-        raise _no_gl(chosen, first, err) from err
+        ctx, last = _try_context(GLContext)
+        if ctx is not None:
+            return ctx
+    raise _no_gl(chosen, first if last == first else f"{first}; OSMesa fallback: {last}")
 
 
-def _no_gl(chosen: str, first: Exception, last: Exception) -> RuntimeError:
-    why = f"{type(first).__name__}: {first}"
-    if last is not first:
-        why += f"; OSMesa fallback: {type(last).__name__}: {last}"
+def _no_gl(chosen: str, why: str) -> RuntimeError:
     return RuntimeError(
         f"the wrist camera needs an offscreen OpenGL context and none could be created with "
         f"MUJOCO_GL={chosen} ({why}). Set MUJOCO_GL=egl (a GPU or Mesa's EGL) or "
         "MUJOCO_GL=osmesa (apt-get install libosmesa6), or collect with --obs lowdim"
     )
+
+
+def _try_context(cls) -> tuple[Any, str]:
+    """``(context, "")``, or ``(None, why)`` when ``cls(64, 64)`` fails. A GLContext whose
+    ``__init__`` failed is left to the garbage collector, and MuJoCo's OSMesa one then fails again
+    in ``__del__`` (no ``_context``), printing "Exception ignored ... Traceback" when its last
+    reference goes: let that happen here, with that report silenced, and keep only the message."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _unraisable: None
+    try:
+        try:
+            return cls(64, 64), ""
+        except Exception as e:
+            why = f"{type(e).__name__}: {e}"
+        gc.collect()  # the failed context, if a reference cycle still holds it
+    finally:
+        sys.unraisablehook = hook
+    return None, why
 
 
 _RENDERER: tuple[int, WristRenderer] | None = None
