@@ -333,8 +333,15 @@ class Task(ABC):
         """Latch stage predicates from the current physics state (called at ~50 Hz)."""
 
     @abstractmethod
+    def final_stage_reached(self, physics: TaskPhysics) -> bool:
+        """Whether the end state meets the last stage (judged once, when the episode ends)."""
+
     def stage_results(self, physics: TaskPhysics, history: StageHistory) -> dict[str, bool]:
-        """Ordered ``{stage: reached}`` at the end of an episode; stage k requires stage k-1."""
+        """Ordered ``{stage: reached}`` at the end of an episode: the stages latched while it ran,
+        the last one judged on the end state; stage k requires stage k-1."""
+        raw = dict(history.reached)
+        raw[self.stages[-1]] = self.final_stage_reached(physics)
+        return self._ordered(self.stages, raw)
 
     def success(self, results: dict[str, bool]) -> bool:
         return bool(results[self.stages[-1]])

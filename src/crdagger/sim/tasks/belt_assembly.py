@@ -629,10 +629,8 @@ class BeltAssemblyTask(Task):
             and float(np.abs(vel).max()) < 0.05
         )
 
-    def stage_results(self, physics: TaskPhysics, history: StageHistory) -> dict[str, bool]:
-        raw = dict(history.reached)
-        raw["released_seated"] = self.is_seated(physics)
-        return self._ordered(self.stages, raw)
+    def final_stage_reached(self, physics: TaskPhysics) -> bool:
+        return self.is_seated(physics)
 
     # -- expert --------------------------------------------------------------------------------
     def expert(

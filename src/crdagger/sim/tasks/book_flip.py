@@ -466,12 +466,10 @@ class BookFlipTask(Task):
         on_shelf = T[2, 3] > Z_SHELF + 0.3 * b.h_m and X_WALL - 0.08 < T[0, 3] < X_WALL
         return bool(self.book_angle(T) >= math.radians(80.0) and on_shelf and speed < 0.02)
 
-    def stage_results(self, physics: TaskPhysics, history: StageHistory) -> dict[str, bool]:
+    def final_stage_reached(self, physics: TaskPhysics) -> bool:
         case: BookCase = physics.case  # type: ignore[assignment]
-        raw = dict(history.reached)
         free = all(n == 0 for n in self._contacts(physics).values())
-        raw["standing"] = free and all(self.is_standing(physics, k) for k in range(len(case.books)))
-        return self._ordered(self.stages, raw)
+        return free and all(self.is_standing(physics, k) for k in range(len(case.books)))
 
     # -- expert --------------------------------------------------------------------------------
     def expert(

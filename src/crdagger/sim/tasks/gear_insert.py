@@ -303,10 +303,8 @@ class GearInsertTask(Task):
         e_xy, dz = self._errors(physics)
         return bool(dz <= -(AXIS_HEIGHT - 0.001) and e_xy <= CLEARANCE + 0.0002)
 
-    def stage_results(self, physics: TaskPhysics, history: StageHistory) -> dict[str, bool]:
-        raw = dict(history.reached)
-        raw["fully_seated"] = self.is_seated(physics)
-        return self._ordered(self.stages, raw)
+    def final_stage_reached(self, physics: TaskPhysics) -> bool:
+        return self.is_seated(physics)
 
     # -- expert --------------------------------------------------------------------------------
     def expert(
