@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import mujoco
 import numpy as np
+from timing import best_of
 
 from crdagger.control import AdmittanceController
 from crdagger.sim.robot import SimRobot
@@ -23,15 +23,6 @@ from crdagger.sim.scene import SceneSpec, build_model
 
 BUDGET_S = 0.002
 TABLE = '<geom name="table" type="box" pos="0 0 0.18" size="0.3 0.3 0.02"/>'
-
-
-def _best_of(fn, n: int, repeats: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(n)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
 
 
 def main() -> dict:
@@ -68,9 +59,9 @@ def main() -> dict:
         for _ in range(n):
             mujoco.mj_step(model, data)
 
-    t_adm = _best_of(admittance, 5000)
-    t_closed = _best_of(closed, 2000)
-    t_raw = _best_of(raw, 5000)
+    t_adm = best_of(admittance, 5000)
+    t_closed = best_of(closed, 2000)
+    t_raw = best_of(raw, 5000)
     res = {
         "admittance_step_us": t_adm * 1e6,
         "admittance_fraction_of_2ms_budget": t_adm / BUDGET_S,

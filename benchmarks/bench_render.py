@@ -16,25 +16,16 @@ import json
 import os
 import sys
 import tempfile
-import time
 
 import mujoco
 import numpy as np
+from timing import best_of
 
 from crdagger.sim.camera import WristCamera, get_renderer
 from crdagger.sim.tasks import get_task, task_names
 
 BUDGET_S = 0.1  # the base's 10 Hz period: one frame per re-plan observation
 TARGET_S = 0.005
-
-
-def _best_of(fn, n: int, repeats: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(n)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
 
 
 def _stored_bytes_per_frame(frames: np.ndarray) -> float:
@@ -73,7 +64,7 @@ def main(size: int = 96) -> dict:
                 frames.append(cam.render())
 
         render(3)  # the first frame uploads the model's meshes and textures
-        t = _best_of(render, 30)
+        t = best_of(render, 30)
         # For the stored size: frames of a moving tool (the timed ones are of one state; GL
         # redraws every frame from scratch, nothing is cached between them).
         T0 = physics.robot.tcp_pose()
