@@ -11,7 +11,13 @@ from crdagger.cli.common import console, fail, print_json
 
 MODES = ("expert", "none", "delta", "takeover", "offline")
 CASE_SETS = ("train", "deploy", "test")
-KIND = {"expert": "demos", "none": "rollouts", "delta": "corrections", "takeover": "corrections", "offline": "corrections"}
+KIND = {
+    "expert": "demos",
+    "none": "rollouts",
+    "delta": "corrections",
+    "takeover": "corrections",
+    "offline": "corrections",
+}
 
 
 def resolve_policy(task: str, policy: str | None) -> str:
@@ -27,20 +33,81 @@ def resolve_policy(task: str, policy: str | None) -> str:
 
 
 def collect(
-    mode: Annotated[str, typer.Option("--mode", help="delta (on-policy delta corrections, the paper's), takeover (HG-DAgger), offline (observe-then-collect), none (plain rollouts), expert (demos).")] = "delta",
-    task: Annotated[str | None, typer.Option("--task", help="Task name (default: the workspace's; see `crdagger tasks list`).")] = None,
-    policy: Annotated[str | None, typer.Option("--policy", help="Policy under correction: a base checkpoint dir, degraded-expert, or 'latest' (default: latest base model).")] = None,
-    residual: Annotated[str | None, typer.Option("--residual", help="Residual checkpoint on top of the base (later DAgger rounds).")] = None,
+    mode: Annotated[
+        str,
+        typer.Option(
+            "--mode",
+            help="delta (on-policy delta corrections, the paper's), takeover (HG-DAgger), offline (observe-then-collect), none (plain rollouts), expert (demos).",
+        ),
+    ] = "delta",
+    task: Annotated[
+        str | None,
+        typer.Option(
+            "--task", help="Task name (default: the workspace's; see `crdagger tasks list`)."
+        ),
+    ] = None,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            "--policy",
+            help="Policy under correction: a base checkpoint dir, degraded-expert, or 'latest' (default: latest base model).",
+        ),
+    ] = None,
+    residual: Annotated[
+        str | None,
+        typer.Option(
+            "--residual", help="Residual checkpoint on top of the base (later DAgger rounds)."
+        ),
+    ] = None,
     episodes: Annotated[int, typer.Option("--episodes", help="Number of episodes to store.")] = 10,
-    whole_episode: Annotated[int, typer.Option("--whole-episode", help="With delta: this many episodes are corrected throughout (button held).")] = 0,
-    out: Annotated[Path | None, typer.Option("--out", help="Episode store to create or append to (default: a new store under data/stores/<task>/).")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of cases, policy variation, noise and the human.")] = 0,
-    cases: Annotated[str | None, typer.Option("--cases", help="train (fresh training cases), deploy (fresh cases from the test distribution) or test (the fixed test list). Default: train for expert demos, deploy for corrections and rollouts.")] = None,
-    case_seed: Annotated[int | None, typer.Option("--case-seed", help="With --cases test: a fresh test list drawn with this seed.")] = None,
+    whole_episode: Annotated[
+        int,
+        typer.Option(
+            "--whole-episode",
+            help="With delta: this many episodes are corrected throughout (button held).",
+        ),
+    ] = 0,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Episode store to create or append to (default: a new store under data/stores/<task>/).",
+        ),
+    ] = None,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of cases, policy variation, noise and the human.")
+    ] = 0,
+    cases: Annotated[
+        str | None,
+        typer.Option(
+            "--cases",
+            help="train (fresh training cases), deploy (fresh cases from the test distribution) or test (the fixed test list). Default: train for expert demos, deploy for corrections and rollouts.",
+        ),
+    ] = None,
+    case_seed: Annotated[
+        int | None,
+        typer.Option(
+            "--case-seed", help="With --cases test: a fresh test list drawn with this seed."
+        ),
+    ] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
-    inject_faults: Annotated[str | None, typer.Option("--inject-faults", help="Test faults of the simulated arm, as KEY:VALUE,...: nan, spike, dropout (probability per 2 ms step of a NaN, a spike-n (150 N) spike or a stale wrist F/T reading), jitter-ms (extra command latency, uniform), seed. E.g. nan:0.001,spike:0.002,dropout:0.01,jitter-ms:4,seed:1. Faulted episodes are stored flagged; training skips them.")] = None,
-    obs: Annotated[str, typer.Option("--obs", help="lowdim (the task's noisy pose estimates) or image (also the wrist camera's RGB frames at the observation rate, an `image` stream; needs offscreen GL: MUJOCO_GL=egl or osmesa).")] = "lowdim",
-    json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
+    inject_faults: Annotated[
+        str | None,
+        typer.Option(
+            "--inject-faults",
+            help="Test faults of the simulated arm, as KEY:VALUE,...: nan, spike, dropout (probability per 2 ms step of a NaN, a spike-n (150 N) spike or a stale wrist F/T reading), jitter-ms (extra command latency, uniform), seed. E.g. nan:0.001,spike:0.002,dropout:0.01,jitter-ms:4,seed:1. Faulted episodes are stored flagged; training skips them.",
+        ),
+    ] = None,
+    obs: Annotated[
+        str,
+        typer.Option(
+            "--obs",
+            help="lowdim (the task's noisy pose estimates) or image (also the wrist camera's RGB frames at the observation rate, an `image` stream; needs offscreen GL: MUJOCO_GL=egl or osmesa).",
+        ),
+    ] = "lowdim",
+    json: Annotated[
+        bool, typer.Option("--json", help="Print machine-readable output only.")
+    ] = False,
 ) -> None:
     """Collect episodes (demos, rollouts or corrections) into an episode store."""
     from crdagger import workspace
@@ -81,13 +148,30 @@ def collect(
         out = out or workspace.new_store_path(t.name, KIND[mode])
     except OSError as e:
         fail(f"cannot create a store under {workspace.data_dir()}: {e.strerror or e}")
-    summary, ids, payload = _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults, obs)
+    summary, ids, payload = _run(
+        t,
+        mode,
+        pol,
+        residual,
+        episodes,
+        whole_episode,
+        out,
+        seed,
+        cases,
+        case_seed,
+        no_track,
+        json,
+        faults,
+        obs,
+    )
     if json:
         print_json(payload)
         return
     from rich.table import Table
 
-    table = Table(title=f"{t.name}: {mode} with {payload['policy']} — stage-wise success ({payload['cases']} cases)")
+    table = Table(
+        title=f"{t.name}: {mode} with {payload['policy']} — stage-wise success ({payload['cases']} cases)"
+    )
     for col in ("stage", "success", "rate", "95% CI (Wilson)"):
         table.add_column(col, justify="left" if col == "stage" else "right")
     for s, (k, n, lo, hi) in summary.rates().items():
@@ -95,13 +179,30 @@ def collect(
     console.print(table)
     extra = f", {sum(summary.corrections)} corrections" if mode in ("delta", "takeover") else ""
     if mode == "offline":
-        extra = f", {summary.failures_found} failures in {summary.rollouts_observed} observed rollouts"
+        extra = (
+            f", {summary.failures_found} failures in {summary.rollouts_observed} observed rollouts"
+        )
     if payload["faulted"]:
         extra += f", {payload['faulted']} faulted (stored flagged; see `crdagger data info`)"
     console.print(f"{len(ids)} episodes in {summary.wall_s:.1f} s{extra} → {out}")
 
 
-def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track, json, faults=None, obs="lowdim"):
+def _run(
+    t,
+    mode,
+    pol,
+    residual,
+    episodes,
+    whole_episode,
+    out,
+    seed,
+    cases,
+    case_seed,
+    no_track,
+    json,
+    faults=None,
+    obs="lowdim",
+):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from crdagger.data.errors import StoreError
@@ -111,14 +212,45 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
     from crdagger.tracking.step import log_collect, log_episode, log_policy, open_step, wrote_store
 
     try:
-        cfg = CollectConfig(mode=mode, policy=pol, residual=residual, episodes=episodes, cases=cases, seed=seed, case_seed=case_seed, whole_episode=whole_episode, runtime=RuntimeConfig(faults=faults, obs=obs))
+        cfg = CollectConfig(
+            mode=mode,
+            policy=pol,
+            residual=residual,
+            episodes=episodes,
+            cases=cases,
+            seed=seed,
+            case_seed=case_seed,
+            whole_episode=whole_episode,
+            runtime=RuntimeConfig(faults=faults, obs=obs),
+        )
     except ValueError as e:
         fail(str(e))
-    params = {"task": t.name, "mode": mode, "policy": cfg.spec.label, "policy_path": pol, "residual": residual, "episodes": episodes, "whole_episode": whole_episode, "cases": cfg.cases, "case_seed": case_seed, "seed": seed, "obs": obs}
+    params = {
+        "task": t.name,
+        "mode": mode,
+        "policy": cfg.spec.label,
+        "policy_path": pol,
+        "residual": residual,
+        "episodes": episodes,
+        "whole_episode": whole_episode,
+        "cases": cfg.cases,
+        "case_seed": case_seed,
+        "seed": seed,
+        "obs": obs,
+    }
     tracker = get_tracker(no_track=no_track)
-    with open_step(tracker, "collect", t.name, name=f"collect-{mode}-{t.name}", params=params) as mlrun:
+    with open_step(
+        tracker, "collect", t.name, name=f"collect-{mode}-{t.name}", params=params
+    ) as mlrun:
         log_policy(mlrun, pol, residual)
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console, disable=json) as progress:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+            disable=json,
+        ) as progress:
             bar = progress.add_task(f"{t.name} {mode}", total=episodes)
             n_ok = n_corr = 0
 
@@ -142,10 +274,22 @@ def _run(t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case
         wrote_store(mlrun, out)
     rates = summary.rates()
     payload = {
-        "task": t.name, "mode": mode, "policy": cfg.spec.label, "cases": cfg.cases, "episodes": len(ids), "store": str(out),
-        "episode_ids": ids, "faulted": _count_faulted(out, ids), "wall_s": summary.wall_s, "corrections_per_episode": summary.corrections,
-        "rollouts_observed": summary.rollouts_observed, "failures_found": summary.failures_found,
-        "stages": {s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]} for s, (k, n, lo, hi) in rates.items()},
+        "task": t.name,
+        "mode": mode,
+        "policy": cfg.spec.label,
+        "cases": cfg.cases,
+        "episodes": len(ids),
+        "store": str(out),
+        "episode_ids": ids,
+        "faulted": _count_faulted(out, ids),
+        "wall_s": summary.wall_s,
+        "corrections_per_episode": summary.corrections,
+        "rollouts_observed": summary.rollouts_observed,
+        "failures_found": summary.failures_found,
+        "stages": {
+            s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]}
+            for s, (k, n, lo, hi) in rates.items()
+        },
     }
     return summary, ids, payload
 

@@ -10,13 +10,26 @@ import typer
 
 from crdagger.cli.common import console, fail, print_json
 
-app = typer.Typer(help="Tune and check the admittance controller (step response, tracking error).", no_args_is_help=True)
+app = typer.Typer(
+    help="Tune and check the admittance controller (step response, tracking error).",
+    no_args_is_help=True,
+)
 
-Law = Annotated[str, typer.Option(help="Control law: eq1 (position spring + damping) or eq2 (adds the velocity reference).")]
+Law = Annotated[
+    str,
+    typer.Option(
+        help="Control law: eq1 (position spring + damping) or eq2 (adds the velocity reference)."
+    ),
+]
 Json = Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")]
 
 
-def _config(law: str, stiffness: list[float] | None, damping: list[float] | None, inertia: list[float] | None):
+def _config(
+    law: str,
+    stiffness: list[float] | None,
+    damping: list[float] | None,
+    inertia: list[float] | None,
+):
     from crdagger.control import AdmittanceConfig
 
     kw = {"law": law}
@@ -47,21 +60,29 @@ class _ServoDefaults:
 
 
 _SERVO = _ServoDefaults()
-GainOpt = typer.Option(help="Override: 1, 2 (translation, rotation) or 6 values; repeat the option per value.")
+GainOpt = typer.Option(
+    help="Override: 1, 2 (translation, rotation) or 6 values; repeat the option per value."
+)
 
 
 @app.command("step-response")
 def step_response_cmd(
     axis: Annotated[str, typer.Option(help="Axis in the tool frame: x y z rx ry rz.")] = "x",
-    force: Annotated[float, typer.Option(help="Constant force [N] (or torque [N·m] on rx/ry/rz).")] = 5.0,
+    force: Annotated[
+        float, typer.Option(help="Constant force [N] (or torque [N·m] on rx/ry/rz).")
+    ] = 5.0,
     duration: Annotated[float, typer.Option(help="Simulated seconds.")] = 1.5,
     law: Law = "eq2",
     stiffness: Annotated[list[float] | None, GainOpt] = None,
     damping: Annotated[list[float] | None, GainOpt] = None,
     inertia: Annotated[list[float] | None, GainOpt] = None,
-    latency_ms: Annotated[float, typer.Option(help="Servo command latency [ms].")] = 1000 * _SERVO.latency_s,
-    lag_ms: Annotated[float, typer.Option(help="Servo first-order lag [ms].")] = 1000 * _SERVO.lag_s,
-    out: Annotated[Path, typer.Option(help="PNG of the response against the ideal spring-mass-damper.")] = Path("reports/step-response.png"),
+    latency_ms: Annotated[float, typer.Option(help="Servo command latency [ms].")] = 1000
+    * _SERVO.latency_s,
+    lag_ms: Annotated[float, typer.Option(help="Servo first-order lag [ms].")] = 1000
+    * _SERVO.lag_s,
+    out: Annotated[
+        Path, typer.Option(help="PNG of the response against the ideal spring-mass-damper.")
+    ] = Path("reports/step-response.png"),
     json: Json = False,
 ):
     """Free-space step response against the ideal M x'' + D x' + K x = F."""
@@ -88,15 +109,24 @@ def step_response_cmd(
     u, k = ("rad", 1.0) if axis.startswith("r") else ("mm", 1000.0)
     from rich.table import Table
 
-    tab = Table(title=f"Step response: {force:g} {res.unit} on {axis}, {law} (ζ = {s['damping_ratio']:.2f})")
+    tab = Table(
+        title=f"Step response: {force:g} {res.unit} on {axis}, {law} (ζ = {s['damping_ratio']:.2f})"
+    )
     for c in ("", f"steady state [{u}]", "overshoot [%]", "2% settling [s]"):
         tab.add_column(c, justify="right")
     tab.add_row("F / K", f"{s['expected_deflection'] * k:.4g}", "", "")
     for name in ("ideal", "commanded", "measured"):
         r = s[name]
-        tab.add_row(name, f"{r['steady_state'] * k:.4g}", f"{r['overshoot_pct']:.1f}", f"{r['settling_time_s']:.3f}")
+        tab.add_row(
+            name,
+            f"{r['steady_state'] * k:.4g}",
+            f"{r['overshoot_pct']:.1f}",
+            f"{r['settling_time_s']:.3f}",
+        )
     console.print(tab)
-    console.print(f"RMS vs ideal: command {s['rms_commanded_vs_ideal'] * k:.3g} {u}, measured {s['rms_measured_vs_ideal'] * k:.3g} {u}")
+    console.print(
+        f"RMS vs ideal: command {s['rms_commanded_vs_ideal'] * k:.3g} {u}, measured {s['rms_measured_vs_ideal'] * k:.3g} {u}"
+    )
     console.print(f"plot: {png}")
 
 
@@ -104,10 +134,17 @@ def step_response_cmd(
 def tracking_error_cmd(
     stroke: Annotated[float, typer.Option(help="Stroke of each move along x [m].")] = 0.2,
     move_time: Annotated[float, typer.Option(help="Duration of each minimum-jerk move [s].")] = 1.0,
-    lookahead_ms: Annotated[float | None, typer.Option(help="Look-ahead Δt [ms] for eq. 3 matching (default: latency + lag).")] = None,
-    latency_ms: Annotated[float, typer.Option(help="Servo command latency [ms].")] = 1000 * _SERVO.latency_s,
-    lag_ms: Annotated[float, typer.Option(help="Servo first-order lag [ms].")] = 1000 * _SERVO.lag_s,
-    out: Annotated[Path, typer.Option(help="PNG of the trajectories and errors.")] = Path("reports/tracking-error.png"),
+    lookahead_ms: Annotated[
+        float | None,
+        typer.Option(help="Look-ahead Δt [ms] for eq. 3 matching (default: latency + lag)."),
+    ] = None,
+    latency_ms: Annotated[float, typer.Option(help="Servo command latency [ms].")] = 1000
+    * _SERVO.latency_s,
+    lag_ms: Annotated[float, typer.Option(help="Servo first-order lag [ms].")] = 1000
+    * _SERVO.lag_s,
+    out: Annotated[Path, typer.Option(help="PNG of the trajectories and errors.")] = Path(
+        "reports/tracking-error.png"
+    ),
     json: Json = False,
 ):
     """Max and RMS tracking error on a fast contact-free move: eq. 1 vs eq. 2, look-ahead off/on."""
@@ -129,14 +166,24 @@ def tracking_error_cmd(
     except OSError as e:
         fail(f"cannot write {out}: {e}")
     if json:
-        print_json({"rows": [r.__dict__ for r in rows], "peak_speed_m_s": series["peak_speed_m_s"], "plot": str(png)})
+        print_json(
+            {
+                "rows": [r.__dict__ for r in rows],
+                "peak_speed_m_s": series["peak_speed_m_s"],
+                "plot": str(png),
+            }
+        )
         return
     from rich.table import Table
 
-    tab = Table(title=f"Tracking error at peak {series['peak_speed_m_s']:.2f} m/s (latency {latency_ms:g} ms, lag {lag_ms:g} ms)")
+    tab = Table(
+        title=f"Tracking error at peak {series['peak_speed_m_s']:.2f} m/s (latency {latency_ms:g} ms, lag {lag_ms:g} ms)"
+    )
     for c in ("law", "look-ahead [ms]", "max [mm]", "RMS [mm]"):
         tab.add_column(c, justify="right")
     for r in rows:
-        tab.add_row(r.law, f"{r.lookahead_s * 1000:.0f}", f"{r.max_error_mm:.1f}", f"{r.rms_error_mm:.1f}")
+        tab.add_row(
+            r.law, f"{r.lookahead_s * 1000:.0f}", f"{r.max_error_mm:.1f}", f"{r.rms_error_mm:.1f}"
+        )
     console.print(tab)
     console.print(f"plot: {png}")

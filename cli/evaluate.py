@@ -25,17 +25,48 @@ def resolve_residual(task: str, residual: str | None) -> str | None:
 
 
 def eval_command(
-    task: Annotated[str | None, typer.Option("--task", help="Task (default: the workspace's).")] = None,
-    policy: Annotated[str | None, typer.Option("--policy", help="Base checkpoint dir, degraded-expert, expert, or 'latest' (default).")] = None,
-    residual: Annotated[str | None, typer.Option("--residual", help="Residual checkpoint dir, or latest / compliant-residual / residual for the newest of that method.")] = None,
-    episodes: Annotated[int | None, typer.Option("--episodes", help="Rollouts (default: one per test case).")] = None,
+    task: Annotated[
+        str | None, typer.Option("--task", help="Task (default: the workspace's).")
+    ] = None,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            "--policy", help="Base checkpoint dir, degraded-expert, expert, or 'latest' (default)."
+        ),
+    ] = None,
+    residual: Annotated[
+        str | None,
+        typer.Option(
+            "--residual",
+            help="Residual checkpoint dir, or latest / compliant-residual / residual for the newest of that method.",
+        ),
+    ] = None,
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="Rollouts (default: one per test case).")
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Evaluation seed (noise, sampling).")] = 0,
-    case_seed: Annotated[int | None, typer.Option("--case-seed", help="Draw a fresh test list from the test distribution.")] = None,
+    case_seed: Annotated[
+        int | None,
+        typer.Option("--case-seed", help="Draw a fresh test list from the test distribution."),
+    ] = None,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 2,
-    base_arm: Annotated[bool, typer.Option("--base-arm/--no-base-arm", help="With --residual, also evaluate the base alone on the same cases.")] = True,
-    out: Annotated[Path | None, typer.Option("--out", help="Store for the rollouts (default: new under data/stores/<task>/).")] = None,
+    base_arm: Annotated[
+        bool,
+        typer.Option(
+            "--base-arm/--no-base-arm",
+            help="With --residual, also evaluate the base alone on the same cases.",
+        ),
+    ] = True,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Store for the rollouts (default: new under data/stores/<task>/)."
+        ),
+    ] = None,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
-    json: Annotated[bool, typer.Option("--json", help="Print machine-readable output only.")] = False,
+    json: Annotated[
+        bool, typer.Option("--json", help="Print machine-readable output only.")
+    ] = False,
 ) -> None:
     """Evaluate a policy (and its matched base arm) stage by stage, with Wilson 95% CIs."""
     from crdagger import workspace
@@ -51,7 +82,9 @@ def eval_command(
     res = resolve_residual(t.name, residual)
     try:
         out = out or workspace.new_store_path(t.name, "evaluations")
-        payload = run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=json)
+        payload = run_eval(
+            t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=json
+        )
     except (ValueError, RuntimeError) as e:
         fail(str(e))
     except OSError as e:  # an unwritable --out or workspace, a full disk
@@ -62,17 +95,27 @@ def eval_command(
     from rich.table import Table
 
     arms = payload["arms"]
-    table = Table(title=f"{t.name}: stage-wise success on {payload['episodes']} test rollouts (Wilson 95% CI)")
+    table = Table(
+        title=f"{t.name}: stage-wise success on {payload['episodes']} test rollouts (Wilson 95% CI)"
+    )
     table.add_column("stage")
     for a in arms:
         table.add_column(a["label"], justify="right")
     for i, s in enumerate(t.stages):
-        table.add_row(s, *[f"{a['stages'][i]['success']}/{a['stages'][i]['n']} {a['stages'][i]['rate']:.0%} [{a['stages'][i]['ci_low']:.0%}, {a['stages'][i]['ci_high']:.0%}]" for a in arms])
+        table.add_row(
+            s,
+            *[
+                f"{a['stages'][i]['success']}/{a['stages'][i]['n']} {a['stages'][i]['rate']:.0%} [{a['stages'][i]['ci_low']:.0%}, {a['stages'][i]['ci_high']:.0%}]"
+                for a in arms
+            ],
+        )
     console.print(table)
     console.print(f"rollouts → {out}")
 
 
-def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=False) -> dict:
+def run_eval(
+    t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=False
+) -> dict:
     """Evaluate and store; returns the JSON payload."""
     from rich.progress import Progress
 
@@ -86,13 +129,44 @@ def run_eval(t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_
         specs.append(PolicySpec(pol))
     cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers)
     n = episodes or len(t.test_cases(case_seed=case_seed))
-    params = {"task": t.name, "policy": pol, "residual": res, "episodes": n, "seed": seed, "case_seed": case_seed, "workers": workers}
+    params = {
+        "task": t.name,
+        "policy": pol,
+        "residual": res,
+        "episodes": n,
+        "seed": seed,
+        "case_seed": case_seed,
+        "workers": workers,
+    }
     with open_step(get_tracker(no_track=no_track), "eval", t.name, params=params) as mlrun:
         log_policy(mlrun, pol, res)
         with Progress(console=console, disable=quiet) as progress:
             bars = {s.label: progress.add_task(f"eval {s.label}", total=n) for s in specs}
-            results = evaluate_arms(t, specs, cfg, out, on_episode=lambda spec, j, rec: progress.advance(bars[spec.label]))
+            results = evaluate_arms(
+                t,
+                specs,
+                cfg,
+                out,
+                on_episode=lambda spec, j, rec: progress.advance(bars[spec.label]),
+            )
         tables = log_eval(mlrun, results)  # the policy, then its matched base arm
         wrote_store(mlrun, out)
-    arms = [{"label": spec.label, "policy": spec.base, "residual": spec.residual, "success_rate": r.success_rate(), "wall_s": r.wall_s, "stages": tab.to_dict("records")} for spec, r, tab in zip(specs, results, tables, strict=True)]
-    return {"task": t.name, "episodes": n, "store": str(out), "seed": seed, "case_seed": case_seed, "arms": arms}
+    arms = [
+        {
+            "label": spec.label,
+            "policy": spec.base,
+            "residual": spec.residual,
+            "success_rate": r.success_rate(),
+            "wall_s": r.wall_s,
+            "stages": tab.to_dict("records"),
+        }
+        for spec, r, tab in zip(specs, results, tables, strict=True)
+    ]
+    return {
+        "task": t.name,
+        "episodes": n,
+        "store": str(out),
+        "seed": seed,
+        "case_seed": case_seed,
+        "arms": arms,
+    }

@@ -60,7 +60,9 @@ def train(
     # (the one place they live; the help names them).
     sampler: Annotated[
         str | None,
-        typer.Option(help="Residuals: uniform | around-onset | post-onset (default: post-onset, denser after a correction starts)."),
+        typer.Option(
+            help="Residuals: uniform | around-onset | post-onset (default: post-onset, denser after a correction starts)."
+        ),
     ] = None,
     sampler_weight: Annotated[
         float | None, typer.Option(help="Residuals: how much denser the window is (default: 4).")
@@ -70,22 +72,33 @@ def train(
     ] = None,
     strategy: Annotated[
         str | None,
-        typer.Option(help="Residuals: decomposition zero-label | whole-episode (default: the paper's choice for the task)."),
+        typer.Option(
+            help="Residuals: decomposition zero-label | whole-episode (default: the paper's choice for the task)."
+        ),
     ] = None,
     head: Annotated[
-        str | None, typer.Option(help="Residuals: action head mlp | gaussian | flow (default: mlp).")
+        str | None,
+        typer.Option(help="Residuals: action head mlp | gaussian | flow (default: mlp)."),
     ] = None,
     lookahead_ms: Annotated[
         str | None,
-        typer.Option(help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (default: the store's labels, else the estimated latency)."),
+        typer.Option(
+            help="Residuals: look-ahead Δt of eq. 3 [ms] for the labels, or 'auto' (default: the store's labels, else the estimated latency)."
+        ),
     ] = None,
     no_base_action: Annotated[
         bool,
-        typer.Option("--no-base-action", help="Residuals: the contact-blind arm, poses relative to the newest measured pose instead of the base's command (with --method residual: neither force nor the pose lag)."),
+        typer.Option(
+            "--no-base-action",
+            help="Residuals: the contact-blind arm, poses relative to the newest measured pose instead of the base's command (with --method residual: neither force nor the pose lag).",
+        ),
     ] = False,
     obs_force: Annotated[
         bool,
-        typer.Option("--obs-force", help="base / retrain: add the contact-wrench window (32 samples, 8 ms apart) to every observation frame."),
+        typer.Option(
+            "--obs-force",
+            help="base / retrain: add the contact-wrench window (32 samples, 8 ms apart) to every observation frame.",
+        ),
     ] = False,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Annotated[
@@ -123,10 +136,22 @@ def train(
             )
             residual = method in ("compliant-residual", "residual")
             if no_base_action and not residual:
-                fail(f"--no-base-action is a residual option; --method {method} has no base action input")
+                fail(
+                    f"--no-base-action is a residual option; --method {method} has no base action input"
+                )
             if obs_force and method not in ("base", "retrain"):
-                fail(f"--obs-force builds a new base network: use it with --method base or retrain, not {method}")
-            options = residual_options(sampler, sampler_weight, sampler_window, strategy, head, lookahead_ms, base_action=False if no_base_action else None)
+                fail(
+                    f"--obs-force builds a new base network: use it with --method base or retrain, not {method}"
+                )
+            options = residual_options(
+                sampler,
+                sampler_weight,
+                sampler_window,
+                strategy,
+                head,
+                lookahead_ms,
+                base_action=False if no_base_action else None,
+            )
             model = {}
             if obs_force:
                 from crdagger.policies.diffusion import FORCE_OBS
@@ -168,7 +193,15 @@ def train(
     console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
 
 
-def residual_options(sampler=None, weight=None, window=None, strategy=None, head=None, lookahead_ms=None, base_action=None):
+def residual_options(
+    sampler=None,
+    weight=None,
+    window=None,
+    strategy=None,
+    head=None,
+    lookahead_ms=None,
+    base_action=None,
+):
     """Validated :class:`~crdagger.training.request.ResidualOptions` from the command line's
     values; ``None`` leaves a field at its default (raises ValueError naming a bad value)."""
     from crdagger.training.request import ResidualOptions
@@ -191,10 +224,18 @@ def _tracked_train(request, resume: bool, quiet: bool, no_track: bool):
     from crdagger.tracking.step import FitMetrics, log_policy, log_train, open_step, read_stores
     from crdagger.training.methods import train as run_train
 
-    with open_step(get_tracker(no_track=no_track), "train", request.task, name=f"train-{request.method}-{request.task}", params=request.to_json()) as mlrun:
+    with open_step(
+        get_tracker(no_track=no_track),
+        "train",
+        request.task,
+        name=f"train-{request.method}-{request.task}",
+        params=request.to_json(),
+    ) as mlrun:
         read_stores(mlrun, request.data, context="training")
         log_policy(mlrun, request.base)
-        callbacks = [FitMetrics(mlrun)] + ([] if quiet else [_Progress(request.method, request.task)])
+        callbacks = [FitMetrics(mlrun)] + (
+            [] if quiet else [_Progress(request.method, request.task)]
+        )
         with callbacks[-1] if not quiet else _nullcontext():
             result = run_train(request, callbacks, resume=resume)
         log_train(mlrun, result)

@@ -45,7 +45,9 @@ def test_pose9_orthonormalises_noisy_rows():
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(finite, min_size=3, max_size=3), quats, st.lists(finite, min_size=3, max_size=3), quats)
+@given(
+    st.lists(finite, min_size=3, max_size=3), quats, st.lists(finite, min_size=3, max_size=3), quats
+)
 def test_relative_and_inverse(xa, qa, xb, qb):
     Ta, Tb = _pose(xa, qa), _pose(xb, qb)
     np.testing.assert_allclose(Ta @ g.relative(Ta, Tb), Tb, atol=1e-12)

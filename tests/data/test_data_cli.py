@@ -206,7 +206,11 @@ def test_export_to_an_unwritable_path_is_a_clear_error(make_store, tmp_path):
     store = make_store(1)
     (tmp_path / "afile").write_text("x")
     out = tmp_path / "afile" / "dp.zarr"
-    _bad(runner.invoke(data_cli.app, ["export", str(store.path), "--out", str(out)]), 2, "cannot write")
+    _bad(
+        runner.invoke(data_cli.app, ["export", str(store.path), "--out", str(out)]),
+        2,
+        "cannot write",
+    )
 
 
 def test_collect_in_an_unwritable_workspace_is_a_clear_error(tmp_path, monkeypatch):

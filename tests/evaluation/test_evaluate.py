@@ -36,18 +36,50 @@ def test_evaluation_is_deterministic_and_parallel_equals_serial():
     spec = PolicySpec("degraded-expert")
     serial = evaluate(task, spec, EvalConfig(episodes=4, seed=1))
     parallel = evaluate(task, spec, EvalConfig(episodes=4, seed=1, workers=2))
-    assert serial.results == parallel.results and serial.case_index == parallel.case_index == [0, 1, 2, 3]
+    assert serial.results == parallel.results and serial.case_index == parallel.case_index == [
+        0,
+        1,
+        2,
+        3,
+    ]
 
 
 def test_eval_cli_json_and_bad_input(tmp_path, monkeypatch):
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
-    r = CliRunner().invoke(app, ["eval", "--task", "gear-insert", "--policy", "degraded-expert", "--episodes", "2", "--workers", "1", "--no-track", "--json"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "--task",
+            "gear-insert",
+            "--policy",
+            "degraded-expert",
+            "--episodes",
+            "2",
+            "--workers",
+            "1",
+            "--no-track",
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["episodes"] == 2 and d["arms"][0]["label"] == "degraded-expert"
     assert [s["stage"] for s in d["arms"][0]["stages"]] == list(get_task("gear-insert").stages)
     r = CliRunner().invoke(app, ["eval", "--task", "gear-insert", "--no-track"])
     assert r.exit_code == 2 and "crdagger train --method base --task gear-insert" in r.output
-    r = CliRunner().invoke(app, ["eval", "--task", "gear-insert", "--policy", "degraded-expert", "--residual", "latest", "--no-track"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "--task",
+            "gear-insert",
+            "--policy",
+            "degraded-expert",
+            "--residual",
+            "latest",
+            "--no-track",
+        ],
+    )
     assert r.exit_code == 2 and "compliant-residual" in r.output
     assert np.isfinite(d["arms"][0]["success_rate"])

@@ -149,13 +149,22 @@ def test_a_residual_checkpoint_loads_in_a_fresh_interpreter(tmp_path):
     m = CompliantResidualPolicy(ResidualConfig(embed_dim=8))
     m.fit_normalizer(torch.randn(50, 3, 9), torch.randn(50, 5, 15), torch.randn(50, 32, 6))
     save_policy(
-        tmp_path / "r", m, kind="residual", model_config=m.config, task="gear-insert",
-        obs_spec={}, action_spec={}, method="compliant-residual", seed=0,
+        tmp_path / "r",
+        m,
+        kind="residual",
+        model_config=m.config,
+        task="gear-insert",
+        obs_spec={},
+        action_spec={},
+        method="compliant-residual",
+        seed=0,
     )
     code = (
         "import sys, torch; from crdagger.policies.checkpoint import load_policy; "
         "m = load_policy(sys.argv[1]); print(type(m).__name__, m.config.action_dim)"
     )
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "r")], capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "r")], capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["CompliantResidualPolicy", "15"]

@@ -68,7 +68,9 @@ def test_rigid_tool_chatters_on_a_rigid_table():
     """Why tools are compliant by default: the same press with a rigid tool limit-cycles."""
     from crdagger.sim.scene import ToolSpec
 
-    robot = SimRobot(build_model(SceneSpec(world_xml=TABLE, tool=ToolSpec(compliance_n_per_m=None))))
+    robot = SimRobot(
+        build_model(SceneSpec(world_xml=TABLE, tool=ToolSpec(compliance_n_per_m=None)))
+    )
     fz = _press(robot, 6.0)
     assert np.std(fz[-250:]) > 5.0
 

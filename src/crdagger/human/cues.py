@@ -113,7 +113,9 @@ class BookCue:
             return Intent(fixed=True, reason="retract-too-early")
         target = T.copy()
         target[0, 3] = T[0, 3] + 0.01
-        return Intent(T_target=target, push_world=np.array([12.0, 0, 0, 0, 0, 0]), reason="retract-too-early")
+        return Intent(
+            T_target=target, push_world=np.array([12.0, 0, 0, 0, 0, 0]), reason="retract-too-early"
+        )
 
 
 class BeltCue:
@@ -185,4 +187,6 @@ def cue_for(task):
     try:
         return CUES[task.name](task)
     except KeyError:
-        raise KeyError(f"no simulated-human cue for task {task.name!r}; known: {', '.join(CUES)}") from None
+        raise KeyError(
+            f"no simulated-human cue for task {task.name!r}; known: {', '.join(CUES)}"
+        ) from None

@@ -47,15 +47,24 @@ def plot_step_response(res, out: Path) -> Path:
 def plot_tracking(rows, series: dict, out: Path) -> Path:
     """Reference vs measured x for eq. 1 / eq. 2, and the error table as bars."""
     plt = _pyplot()
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True, width_ratios=[2, 1])
+    fig, (a0, a1) = plt.subplots(
+        1, 2, figsize=(11, 4), constrained_layout=True, width_ratios=[2, 1]
+    )
     t = series["t_s"]
     a0.plot(t, series["reference_x"] * 1000, "k--", lw=2, label="reference")
     for law in ("eq1", "eq2"):
         a0.plot(t, series[f"measured_x_{law}"] * 1000, lw=1.3, label=f"measured, {law}")
-    a0.set(xlabel="time [s]", ylabel="x [mm]", title=f"Fast reference (peak {series['peak_speed_m_s']:.2f} m/s)")
+    a0.set(
+        xlabel="time [s]",
+        ylabel="x [mm]",
+        title=f"Fast reference (peak {series['peak_speed_m_s']:.2f} m/s)",
+    )
     a0.grid(alpha=0.3)
     a0.legend(fontsize=8)
-    labels = [f"{r.law}\n{'look-ahead ' + format(r.lookahead_s * 1000, '.0f') + ' ms' if r.lookahead_s else 'no look-ahead'}" for r in rows]
+    labels = [
+        f"{r.law}\n{'look-ahead ' + format(r.lookahead_s * 1000, '.0f') + ' ms' if r.lookahead_s else 'no look-ahead'}"
+        for r in rows
+    ]
     x = np.arange(len(rows))
     a1.bar(x - 0.2, [r.max_error_mm for r in rows], 0.4, label="max")
     a1.bar(x + 0.2, [r.rms_error_mm for r in rows], 0.4, label="RMS")

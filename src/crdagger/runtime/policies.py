@@ -35,7 +35,9 @@ class PolicySpec:
             )
         if self.residual is not None:
             if self.base in SCRIPTED:
-                raise ValueError("a residual runs on top of a trained base policy, not a scripted one")
+                raise ValueError(
+                    "a residual runs on top of a trained base policy, not a scripted one"
+                )
             if not Path(self.residual).is_dir():
                 raise ValueError(f"residual checkpoint {self.residual!r} is not a directory")
 
@@ -62,7 +64,9 @@ class PolicyFactory:
             # machine and far faster on a loaded one (measured: 2 threads collapse under load).
             torch.set_num_threads(1)
 
-            self._base = BasePolicy.load(spec.base, expect_task=task.name, expect_obs_width=task.obs_dim)
+            self._base = BasePolicy.load(
+                spec.base, expect_task=task.name, expect_obs_width=task.obs_dim
+            )
             if spec.residual is not None:
                 from crdagger.policies.residual_runner import ResidualRunner
 
@@ -73,15 +77,20 @@ class PolicyFactory:
 
                     warnings.warn(
                         f"residual {spec.residual} was trained over base {trained_on}, "
-                        f"not {spec.base}", stacklevel=2,
+                        f"not {spec.base}",
+                        stacklevel=2,
                     )
 
     def __call__(self, case, seed: int):
         task, spec = self.task, self.spec
         if spec.base == "expert":
-            return task.expert(case, np.random.default_rng(seed + 1), source="privileged", use_force=True)
+            return task.expert(
+                case, np.random.default_rng(seed + 1), source="privileged", use_force=True
+            )
         if spec.base == "degraded-expert":
-            return task.expert(case, np.random.default_rng(seed + 1), source="observed", use_force=False)
+            return task.expert(
+                case, np.random.default_rng(seed + 1), source="observed", use_force=False
+            )
         from crdagger.runtime.stack import PolicyStack
 
         if self._residual is not None:

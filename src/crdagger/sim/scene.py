@@ -38,7 +38,9 @@ class ToolSpec:
     loop was measured to oscillate (±11 mm under a 5 N push with no servo latency); at 0.15 kg
     the 5 N step settles at F/K with <10% overshoot at every latency tried (0-80 ms)."""
 
-    geoms_xml: str = '<geom name="tool_shaft" type="capsule" fromto="0 0 0 0 0 -0.08" size="0.01" mass="0.1"/>'
+    geoms_xml: str = (
+        '<geom name="tool_shaft" type="capsule" fromto="0 0 0 0 0 -0.08" size="0.01" mass="0.1"/>'
+    )
     tcp_pos_m: tuple[float, float, float] = (0.0, 0.0, -0.09)
     tcp_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     handle_pos_m: tuple[float, float, float] = (0.0, 0.0, -0.03)
@@ -58,8 +60,14 @@ class ToolSpec:
 
     def __post_init__(self):
         if self.compliance_n_per_m is not None and not self.compliance_n_per_m > 0:
-            raise ValueError(f"compliance_n_per_m must be > 0 or None, got {self.compliance_n_per_m}")
-        if not (self.compliance_nm_per_rad > 0 and self.tip_mass_kg > 0 and self.compliance_damping_ratio > 0):
+            raise ValueError(
+                f"compliance_n_per_m must be > 0 or None, got {self.compliance_n_per_m}"
+            )
+        if not (
+            self.compliance_nm_per_rad > 0
+            and self.tip_mass_kg > 0
+            and self.compliance_damping_ratio > 0
+        ):
             raise ValueError("tool compliance, tip mass and damping ratio must be > 0")
 
     def tip_xml(self) -> str:
@@ -67,7 +75,12 @@ class ToolSpec:
         tcp = f'<site name="tcp" pos="{_fmt(self.tcp_pos_m)}" quat="{_fmt(self.tcp_quat)}" size="0.004" rgba="0 1 0 1"/>'
         if self.compliance_n_per_m is None:
             return f"{self.geoms_xml}\n{tcp}"
-        k, kr, z, m = self.compliance_n_per_m, self.compliance_nm_per_rad, self.compliance_damping_ratio, self.tip_mass_kg
+        k, kr, z, m = (
+            self.compliance_n_per_m,
+            self.compliance_nm_per_rad,
+            self.compliance_damping_ratio,
+            self.tip_mass_kg,
+        )
         c = 2 * z * (k * m) ** 0.5
         r2 = sum(x * x for x in self.tcp_pos_m) or 1e-4
         cr = 2 * z * (kr * m * r2) ** 0.5
@@ -106,7 +119,6 @@ class SceneSpec:
     floor: bool = True
     offscreen_size: tuple[int, int] = (320, 240)
 
-
     def servo_gains(self) -> list[tuple[str, float, float, float]]:
         """(joint, kp, kv, force limit) per servo; kv gives critical damping of the axis."""
         m_t = self.flange_mass_kg + 0.3
@@ -114,7 +126,9 @@ class SceneSpec:
         kv_t = 2.0 * (self.servo_kp_n_per_m * m_t) ** 0.5
         kv_r = 2.0 * (self.servo_kp_nm_per_rad * i_r) ** 0.5
         lin = [(j, self.servo_kp_n_per_m, kv_t, self.servo_max_force_n) for j in SERVO_JOINTS[:3]]
-        rot = [(j, self.servo_kp_nm_per_rad, kv_r, self.servo_max_torque_nm) for j in SERVO_JOINTS[3:]]
+        rot = [
+            (j, self.servo_kp_nm_per_rad, kv_r, self.servo_max_torque_nm) for j in SERVO_JOINTS[3:]
+        ]
         return lin + rot
 
 

@@ -99,7 +99,10 @@ def step_response(
     K, D, M = config.stiffness[i], config.damping[i], config.inertia[i]
     if K <= 0:
         raise ValueError(f"stiffness on {axis} is {K}: a step response needs K > 0")
-    robot = SimRobot(build_model(SceneSpec(timestep_s=config.dt_s)), servo=servo or ServoConfig(control_dt_s=config.dt_s))
+    robot = SimRobot(
+        build_model(SceneSpec(timestep_s=config.dt_s)),
+        servo=servo or ServoConfig(control_dt_s=config.dt_s),
+    )
     robot.reset(START_POSE)
     ctrl = AdmittanceController(config)
     ctrl.reset(START_POSE)
@@ -225,5 +228,7 @@ def tracking_error(
         for la in (0.0, lookahead_s):
             matched = np.array([history.at(tm - la)[:3, 3] for tm in t_meas])
             err = np.linalg.norm(meas - matched, axis=1) * 1000.0
-            rows.append(TrackingRow(law, float(la), float(err.max()), float(np.sqrt(np.mean(err**2)))))
+            rows.append(
+                TrackingRow(law, float(la), float(err.max()), float(np.sqrt(np.mean(err**2))))
+            )
     return rows, series

@@ -24,7 +24,12 @@ class StudyState:
         return self.directory / "state.json"
 
     def save(self) -> None:
-        doc = {"config": self.config, "parent_run_id": self.parent_run_id, "outputs": self.outputs, "failed": self.failed}
+        doc = {
+            "config": self.config,
+            "parent_run_id": self.parent_run_id,
+            "outputs": self.outputs,
+            "failed": self.failed,
+        }
         tmp = self.file.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc, indent=2, default=str))
         tmp.replace(self.file)
