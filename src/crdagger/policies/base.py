@@ -218,6 +218,33 @@ class BasePolicy:
         """``(To, Do)`` -> ``(Ta, 4, 4)`` planned ``T_world_tcp`` (batched: ``(B, Ta, 4, 4)``)."""
         return geometry.pose9_to_matrix(self.act_pose9(obs_history, noise))
 
+    def draw_noise(self) -> torch.Tensor:
+        """The DDIM start ``(1, Ta, Da)`` of this policy's next plan, from its own generator
+        (what :meth:`act` draws)."""
+        c = self.model.config
+        return torch.randn((1, c.horizon, c.action_dim), generator=self._gen)
+
+    @staticmethod
+    def act_episodes(policies: list[BasePolicy], histories: list[np.ndarray]) -> np.ndarray:
+        """One plan for each of several episodes' policies in one network call:
+        ``(B, Ta, 4, 4)``. Each episode's noise comes from its own generator, so an episode's
+        plan does not depend on which others share the batch beyond float rounding (a batch of
+        one is :meth:`act` bit for bit). The policies must share one model."""
+        model = policies[0].model
+        if any(p.model is not model for p in policies):
+            raise ValueError("act_episodes: the policies must share one model")
+        noise = torch.cat([p.draw_noise() for p in policies]).numpy()
+        return policies[0].act(np.stack(histories), noise)
+
+    @staticmethod
+    def encode_episodes(policies: list[BasePolicy], histories: list[np.ndarray]) -> np.ndarray:
+        """:meth:`encode` of several episodes' histories in one call ``(B, E)`` (the policies
+        must share one model)."""
+        model = policies[0].model
+        if any(p.model is not model for p in policies):
+            raise ValueError("encode_episodes: the policies must share one model")
+        return policies[0].encode(np.stack(histories))
+
     def encode(self, obs_history: np.ndarray) -> np.ndarray:
         """Observation embedding ``(To, Do) -> (E,)`` (batched ``(B, E)``), as the residual
         sees it."""

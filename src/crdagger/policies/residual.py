@@ -318,24 +318,34 @@ class CompliantResidualPolicy(nn.Module):
 
     @torch.no_grad()
     def predict(
-        self, embedding, poses, wrench=None, generator: torch.Generator | None = None
+        self,
+        embedding,
+        poses,
+        wrench=None,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``(B, H, A)`` unnormalised actions. The Gaussian head samples when a generator is
-        given (the paper samples) and returns the mean otherwise; flow always integrates from
-        noise drawn from ``generator`` (seed it for reproducible rollouts)."""
+        """``(B, H, A)`` unnormalised actions. The Gaussian head samples when a generator or
+        ``noise`` is given (the paper samples) and returns the mean otherwise; flow always
+        integrates from noise, ``noise (B, H, A)`` or drawn from ``generator`` (seed it for
+        reproducible rollouts)."""
         c = self.config
         f = self._features(embedding, poses, wrench)
         B = f.shape[0]
+        shape = (B, c.horizon, c.action_dim)
+        if noise is not None and tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
         if c.head == "mlp":
             y = self.head(f).view(B, c.horizon, c.action_dim)
         elif c.head == "gaussian":
             mu, logvar = self.head(f).view(B, c.horizon, 2, c.action_dim).unbind(2)
             y = mu
-            if generator is not None:
+            if noise is None and generator is not None:
                 noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+            if noise is not None:
                 y = mu + torch.exp(0.5 * logvar.clamp(-10.0, 5.0)) * noise
         else:
-            y = torch.randn((B, c.horizon, c.action_dim), generator=generator, dtype=f.dtype)
+            y = torch.randn(shape, generator=generator, dtype=f.dtype) if noise is None else noise
             dt = 1.0 / c.flow_steps
             for k in range(c.flow_steps):
                 t = torch.full((B,), k * dt, dtype=f.dtype)

@@ -79,19 +79,43 @@ class ResidualRunner:
 
         A force window with non-finite samples is repaired by holding the last finite value
         (a dropped sensor packet must not poison the network input)."""
-        emb = torch.as_tensor(np.asarray(embedding, dtype=np.float32))[None]
-        p = torch.as_tensor(np.asarray(poses9, dtype=np.float32))[None]
-        w = None
-        if self.use_force:
-            w_np = np.asarray(wrench, dtype=np.float32)
-            if not np.all(np.isfinite(w_np)):
-                w_np = _hold_last_finite(w_np)
-            w = torch.from_numpy(w_np)[None]
-        gen = self._gen if self.model.config.head != "mlp" else None
-        out = self.model.predict(emb, p, w, generator=gen)[0].double().numpy()
-        deltas = geometry.pose9_to_matrix(out[:, :9])
-        wrenches = out[:, 9:] if self.use_force else np.zeros((self.geometry.horizon, 6))
+        ((deltas, wrenches),) = ResidualRunner.predict_episodes(
+            [self], [(embedding, poses9, wrench)]
+        )
         return deltas, wrenches
+
+    @staticmethod
+    def predict_episodes(
+        runners: list[ResidualRunner], inputs: list[tuple]
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`predict` for several episodes in one network call (the runners share one
+        model; each sampling head draws its noise from its own episode's generator)."""
+        r0 = runners[0]
+        if any(r.model is not r0.model for r in runners):
+            raise ValueError("predict_episodes: the runners must share one model")
+        c = r0.model.config
+        emb = torch.as_tensor(np.stack([np.asarray(e, dtype=np.float32) for e, _, _ in inputs]))
+        p = torch.as_tensor(np.stack([np.asarray(q, dtype=np.float32) for _, q, _ in inputs]))
+        w = None
+        if r0.use_force:
+            ws = []
+            for _, _, wrench in inputs:
+                w_np = np.asarray(wrench, dtype=np.float32)
+                ws.append(w_np if np.all(np.isfinite(w_np)) else _hold_last_finite(w_np))
+            w = torch.from_numpy(np.stack(ws))
+        noise = None
+        if c.head != "mlp":
+            noise = torch.cat([r.draw_noise() for r in runners])
+        out = r0.model.predict(emb, p, w, noise=noise).double().numpy()
+        deltas = geometry.pose9_to_matrix(out[:, :, :9])
+        wrenches = out[:, :, 9:] if r0.use_force else np.zeros((len(runners), c.horizon, 6))
+        return [(deltas[i], wrenches[i]) for i in range(len(runners))]
+
+    def draw_noise(self) -> torch.Tensor:
+        """The noise ``(1, H, A)`` of this episode's next sampled prediction (Gaussian and flow
+        heads), from its own generator."""
+        c = self.model.config
+        return torch.randn((1, c.horizon, c.action_dim), generator=self._gen)
 
 
 def _hold_last_finite(w: np.ndarray) -> np.ndarray:

@@ -62,6 +62,11 @@ class ResidualModel(Protocol):
         """-> (deltas (H, 4, 4), wrenches (H, 6))."""
         ...
 
+    @staticmethod
+    def predict_episodes(runners: list, inputs: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`predict` for several episodes (runners sharing one model) in one call."""
+        ...
+
 
 class PolicyStack(Policy):
     """A :class:`~crdagger.sim.tasks.base.Policy` made of a base policy (and a residual).
@@ -131,44 +136,73 @@ class PolicyStack(Policy):
         self._next_plan_t = t_s
 
     def act(self, t_s: float, physics, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        robot = physics.robot
+        return step_stacks([self], t_s, [physics], [obs])[0]
+
+    # -- the phases of one tick (see step_stacks) ---------------------------------------------
+    def _observe(self, robot, t_s: float, obs: np.ndarray) -> bool:
+        """Take a new observation (the runtime passes the same array between 10 Hz frames);
+        True when the residual needs its embedding of the new history."""
         bw = self._base_wrench
         if bw is not None and self._tick % self.base.force_stride == 0:
             bw[:-1] = bw[1:]
             bw[-1] = robot.contact_wrench()
-        if self._obs_seen is None or obs is not self._obs_seen:
-            # A new observation (the runtime passes the same array between 10 Hz frames).
-            self._obs_seen = obs
-            self._hist = self.base.observe(obs) if bw is None else self.base.observe(obs, bw)
-            self._t_obs = t_s
-            if self.residual is not None:
-                self._emb = self.base.encode(self._hist)
-        if not self.paused and (t_s >= self._next_plan_t - 1e-9 or len(self._buffer) == 0):
-            poses = self.base.act(self._hist)
-            times = self._t_obs + self.base.action_offsets_s
-            if len(self._buffer) == 0:  # first plan (or after take-over): start from here
-                self._buffer.append(
-                    t_s - 1e-6, robot.tcp_pose() if self.n_base_calls == 0 else poses[0]
-                )
-            self._buffer.replace_from(times, poses)
-            self._next_plan_t = self._t_obs + self.base.n_action_steps * self.base.action_dt_s
-            self.n_base_calls += 1
-            self.base_log.append((t_s, times, poses))
-        T_base = self._buffer.at(t_s) if len(self._buffer) else robot.tcp_pose()
+        if self._obs_seen is not None and obs is self._obs_seen:
+            return False
+        self._obs_seen = obs
+        self._hist = self.base.observe(obs) if bw is None else self.base.observe(obs, bw)
+        self._t_obs = t_s
+        return self.residual is not None
+
+    def _wants_plan(self, t_s: float) -> bool:
+        return not self.paused and (t_s >= self._next_plan_t - 1e-9 or len(self._buffer) == 0)
+
+    def _take_plan(self, robot, t_s: float, poses: np.ndarray) -> None:
+        times = self._t_obs + self.base.action_offsets_s
+        if len(self._buffer) == 0:  # first plan (or after take-over): start from here
+            self._buffer.append(
+                t_s - 1e-6, robot.tcp_pose() if self.n_base_calls == 0 else poses[0]
+            )
+        self._buffer.replace_from(times, poses)
+        self._next_plan_t = self._t_obs + self.base.n_action_steps * self.base.action_dt_s
+        self.n_base_calls += 1
+        self.base_log.append((t_s, times, poses))
+
+    def _residual_input(self, robot, T_base: np.ndarray) -> tuple | None:
+        """Advance the residual's wrench and pose rings; at a query tick, its network input
+        ``(embedding, poses9, wrench window)``."""
         r = self.residual
-        if r is None:
-            self._tick += 1
-            return T_base, None
         g = r.geometry
         k = self._tick
         if k % g.wrench_stride == 0:
             self._wrench_ring[:-1] = self._wrench_ring[1:]
             self._wrench_ring[-1] = robot.contact_wrench()
-        if k % self._query_every == 0:
-            self._pose_ring[:-1] = self._pose_ring[1:]
-            self._pose_ring[-1] = robot.tcp_pose()
-            self._query(t_s, T_base)
+        if k % self._query_every:
+            return None
+        self._pose_ring[:-1] = self._pose_ring[1:]
+        self._pose_ring[-1] = robot.tcp_pose()
+        # The pose input's reference: the base command, or (the contact-blind arm) the
+        # newest measured pose, so the base command reaches no input.
+        T_ref = T_base if getattr(r, "base_action", True) else self._pose_ring[-1]
+        T_inv = geometry.invert(T_ref)
+        idx = np.arange(g.pose_history) * g.pose_history_stride
+        poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
+        wrench = self._wrench_ring[:: g.wrench_stride][-g.force_window :] if r.use_force else None
+        return self._emb, poses9, wrench
+
+    def _take_residual(self, t_s: float, deltas: np.ndarray, wrenches: np.ndarray) -> None:
+        self._res_delta, self._res_wrench = deltas, wrenches
+        self._res_t = t_s
+        self.n_residual_calls += 1
+        self.residual_log.append(
+            (t_s, np.concatenate([geometry.matrix_to_pose9(deltas), wrenches], axis=1))
+        )
+
+    def _output(self, t_s: float, T_base: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         self._tick += 1
+        r = self.residual
+        if r is None:
+            return T_base, None
+        g = r.geometry
         # The frame for t + L (see the module docstring), linearly between frames.
         j = (t_s + r.lookahead_s - self._res_t) / g.frame_dt_s - 1.0
         j = min(max(j, 0.0), g.horizon - 1.0)
@@ -183,28 +217,6 @@ class PolicyStack(Policy):
         w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
         self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
         return T_base @ D, self._w_ref
-
-    def _query(self, t_s: float, T_base: np.ndarray) -> None:
-        r = self.residual
-        g = r.geometry
-        # The pose input's reference: the base command, or (the contact-blind arm) the
-        # newest measured pose, so the base command reaches no input.
-        T_ref = T_base if getattr(r, "base_action", True) else self._pose_ring[-1]
-        T_inv = geometry.invert(T_ref)
-        idx = np.arange(g.pose_history) * g.pose_history_stride
-        poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
-        wrench = self._wrench_ring[:: g.wrench_stride][-g.force_window :] if r.use_force else None
-        self._res_delta, self._res_wrench = r.predict(self._emb, poses9, wrench)
-        self._res_t = t_s
-        self.n_residual_calls += 1
-        self.residual_log.append(
-            (
-                t_s,
-                np.concatenate(
-                    [geometry.matrix_to_pose9(self._res_delta), self._res_wrench], axis=1
-                ),
-            )
-        )
 
     def streams(self) -> dict[str, dict[str, np.ndarray]]:
         """``base_commands`` and ``residual`` streams for the episode store."""
@@ -221,3 +233,58 @@ class PolicyStack(Policy):
                 "action": np.stack([r[1] for r in self.residual_log]).astype(np.float32),
             }
         return out
+
+
+def step_stacks(
+    stacks: list[PolicyStack], t_s: float, physics: list, obs: list[np.ndarray]
+) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """One control tick of several episodes' stacks in lockstep (all at time ``t_s``), each
+    network call batched over the episodes that need it this tick: the residual's embedding
+    of a new observation, the base's re-plans, then the residual queries (which read the new
+    plan). Per episode the operations are those of :meth:`PolicyStack.act` in its order, so
+    a lockstep batch of one is a plain episode bit for bit; in a larger batch an episode's
+    actions differ only by float32 rounding of the batched matrix products."""
+    from crdagger.policies.base import BasePolicy
+
+    n = len(stacks)
+    robots = [p.robot for p in physics]
+    todo = [i for i in range(n) if stacks[i]._observe(robots[i], t_s, obs[i])]
+    for group in _by_model(todo, stacks, lambda s: s.base):
+        embs = BasePolicy.encode_episodes(
+            [stacks[i].base for i in group], [stacks[i]._hist for i in group]
+        )
+        for i, e in zip(group, embs, strict=True):
+            stacks[i]._emb = e
+    todo = [i for i in range(n) if stacks[i]._wants_plan(t_s)]
+    for group in _by_model(todo, stacks, lambda s: s.base):
+        plans = BasePolicy.act_episodes(
+            [stacks[i].base for i in group], [stacks[i]._hist for i in group]
+        )
+        for i, poses in zip(group, plans, strict=True):
+            stacks[i]._take_plan(robots[i], t_s, poses)
+    T_base = [
+        s._buffer.at(t_s) if len(s._buffer) else robots[i].tcp_pose() for i, s in enumerate(stacks)
+    ]
+    queries = {}
+    for i, s in enumerate(stacks):
+        if s.residual is not None:
+            q = s._residual_input(robots[i], T_base[i])
+            if q is not None:
+                queries[i] = q
+    for group in _by_model(list(queries), stacks, lambda s: s.residual):
+        runner = type(stacks[group[0]].residual)
+        outs = runner.predict_episodes(
+            [stacks[i].residual for i in group], [queries[i] for i in group]
+        )
+        for i, (deltas, wrenches) in zip(group, outs, strict=True):
+            stacks[i]._take_residual(t_s, deltas, wrenches)
+    return [s._output(t_s, T_base[i]) for i, s in enumerate(stacks)]
+
+
+def _by_model(indices: list[int], stacks: list[PolicyStack], part) -> list[list[int]]:
+    """``indices`` grouped by the network object behind ``part(stack)``, in order: one batched
+    call per shared model."""
+    groups: dict[int, list[int]] = {}
+    for i in indices:
+        groups.setdefault(id(part(stacks[i]).model), []).append(i)
+    return list(groups.values())
