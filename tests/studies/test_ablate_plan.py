@@ -165,6 +165,27 @@ def test_batch_and_multi_batch_plans():
     small, one = jobs["small-batches-s0"].params, jobs["one-batch-s0"].params
     assert (small["warmup"], small["batch_size"], small["rounds"]) == (20, 10, 4)
     assert (one["batch_size"], one["rounds"]) == (50, 1) and small["cumulative"] is False
+
+
+def test_batch_size_has_the_papers_newest_batch_only_arm_whatever_cumulative_says():
+    """The paper's small-batch arm (§5.5): each update on the newest batch only; the
+    cumulative arm beside it, and the same rounds and collection seeds in both."""
+    for cumulative in (True, False):
+        cfg = AblationConfig(study="batch-size", episodes=50, cumulative=cumulative)
+        jobs = by_name(plan_jobs(cfg, ctx()))
+        assert {j.variant for j in jobs.values()} == {
+            "base",
+            "one-batch",
+            "small-batches",
+            "small-batches-newest",
+        }
+        newest, small = jobs["small-batches-newest-s0"], jobs["small-batches-s0"]
+        assert newest.kind == "dagger-eval" and newest.params["cumulative"] is False
+        assert small.params["cumulative"] is cumulative
+        same = ("rounds", "batch_size", "warmup", "collect_seed", "whole_episode", "matched")
+        assert {k: newest.params[k] for k in same} == {k: small.params[k] for k in same}
+    pruned = plan_jobs(AblationConfig(study="batch-size", variants=["small-batches-newest"]), ctx())
+    assert {j.name for j in pruned} == {"base-s0", "small-batches-newest-s0"}
     jobs = by_name(plan_jobs(AblationConfig(study="multi-batch", rounds=3), ctx()))
     assert jobs["dagger-s0"].params["rounds"] == 3
     assert [jobs[f"{v}-s0"].params["residual"] for v in ("1-batch", "2-batches", "3-batches")] == [

@@ -226,13 +226,23 @@ def test_batch_size_one_batch_vs_small_batches(home):
         tiny("batch-size", episodes=2, rounds=1, whole_episode=0), get_tracker(no_track=True)
     )
     assert not res.failed, res.failed
-    assert list(res.summary["arm"]) == ["base", "one-batch", "small-batches"]
+    assert list(res.summary["arm"]) == [
+        "base",
+        "one-batch",
+        "small-batches",
+        "small-batches-newest",
+    ]
     import json
 
+    from crdagger.policies.checkpoint import read_checkpoint
+
     state = json.loads((res.directory / "state.json").read_text())["outputs"]
-    assert (
-        len(state["one-batch-s0"]["models"]) == 1 and len(state["small-batches-s0"]["models"]) == 2
-    )
+    assert len(state["one-batch-s0"]["models"]) == 1
+    # the last update: on both batches (cumulative) or on the newest batch only
+    for arm, stores in (("small-batches", 2), ("small-batches-newest", 1)):
+        models = state[f"{arm}-s0"]["models"]
+        assert len(models) == 2, arm
+        assert len(read_checkpoint(models[-1]).data) == stores, arm
 
 
 def test_ray_executor_runs_jobs_and_returns_errors(home):

@@ -112,7 +112,7 @@ def study_variants(
         "update-method": (*UPDATE_METHODS, *UPDATE_VARIANTS),
         "policy-head": tuple(HEADS),
         "correction-method": CORRECTION_METHODS,
-        "batch-size": ("one-batch", "small-batches"),
+        "batch-size": ("one-batch", "small-batches", "small-batches-newest"),
         "multi-batch": tuple(
             f"{r}-batch" if r == 1 else f"{r}-batches" for r in range(1, rounds + 1)
         ),

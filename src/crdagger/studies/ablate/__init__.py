@@ -40,12 +40,13 @@ The studies (variants; what is shared; what differs):
     residual; the paper pairs it with retrain/finetune, which ``main-comparison`` covers (retrain
     and finetune learn offline demos' own ``pose_ref`` as the action label).
 ``batch-size``  one batch of ``episodes`` (50) vs a warm-up of 40% (20) then ``rounds`` (3)
-    updates of 20% (10) each, via :func:`crdagger.studies.dagger.run_dagger`. By default each
-    update retrains the residual on every batch so far (``cumulative = true``: the same data and
-    epochs as the one-batch arm, only its collection differs: the later batches are collected
-    with the intermediate residual running). ``cumulative = false`` trains each update on the
-    newest batch only — the closest ``run_dagger`` offers to the paper's small-batch arm, which
-    finetuned on the newest data (run_dagger trains from scratch; it has no warm start).
+    updates of 20% (10) each, via :func:`crdagger.studies.dagger.run_dagger`, in two arms.
+    ``small-batches`` retrains each update on every batch so far by default (``cumulative =
+    true``: the same data and epochs as the one-batch arm, only its collection differs: the
+    later batches are collected with the intermediate residual running).
+    ``small-batches-newest`` trains each update on the newest batch only, whatever
+    ``cumulative`` says — the closest ``run_dagger`` offers to the paper's small-batch arm,
+    which finetuned on the newest data (run_dagger trains from scratch; it has no warm start).
 ``multi-batch``  1, 2, 3 batches of ``episodes``: one DAgger run of ``rounds`` rounds per seed,
     every round's residual evaluated.
 ``tracking``  eq. 1 vs eq. 2 × look-ahead off (0 ms) / on (the latency estimated from the
