@@ -38,6 +38,7 @@ _HEADLINE = {
     "stagewise": "headline",
     "tracking-error": "episodes",
     "ablation": "headline",
+    "findings": "headline",
 }
 
 
@@ -80,14 +81,21 @@ def _build(fn: Any, *args: Any, **kw: Any) -> Report:
 
 
 def _finish(
-    report: Report, task: str, out: Path | None, json: bool, no_track: bool, params: dict
+    report: Report,
+    task: str,
+    out: Path | None,
+    json: bool,
+    no_track: bool,
+    params: dict,
+    extra: dict[str, Path] | None = None,
 ) -> None:
-    """Save PNG/CSV/summary, log the run, print the summary."""
+    """Save PNG/CSV/summary, log the run, print the summary (``extra``: files the command
+    wrote itself, listed with the others)."""
     from crdagger import workspace
 
     out_dir = out if out is not None else workspace.reports_dir() / report.name
     try:
-        written = report.save(out_dir)
+        written = report.save(out_dir) | (extra or {})
     except OSError as e:
         report.close()
         fail(f"cannot write {out_dir}: {e}")
@@ -406,3 +414,105 @@ def ablation_cmd(
             "state": [str(st.directory) for st in states],
         },
     )
+
+
+# what a study was run with that changes what it measures, shown on each row read from it
+_STUDY_SETTINGS = (
+    "episodes",
+    "eval_episodes",
+    "episode_s",
+    "residual_epochs",
+    "max_steps",
+    "strategy",
+    "lookahead_ms",
+    "cumulative",
+    "rounds",
+    "variants",
+)
+
+
+def _study_runs(dirs: list[Path] | None) -> list:
+    """The study directories (default: every one under data/ablations/), oldest first, as the
+    findings report reads them."""
+    from crdagger import workspace
+    from crdagger.reports.findings import StudyRun
+    from crdagger.studies.ablate import AblationState, arm_evals, level_arms
+
+    root = workspace.data_dir() / "ablations"
+    if dirs is None:
+        dirs = sorted(p.parent for p in root.glob("*/state.json")) if root.is_dir() else []
+    runs = []
+    for d in dirs:
+        try:
+            st = AblationState.load(d)
+            c = st.config
+            runs.append(
+                StudyRun(
+                    directory=Path(d).resolve(),
+                    study=c["study"],
+                    task=c["task"],
+                    parent_run_id=st.parent_run_id,
+                    arms=tuple(arm_evals(st)),
+                    run_ids={
+                        o["eval_store"]: o.get("run_id")
+                        for o in st.outputs.values()
+                        if "eval_store" in o
+                    },
+                    levels=level_arms(c),
+                    seeds=int(c.get("seeds", 1)),
+                    settings={k: c[k] for k in _STUDY_SETTINGS if c.get(k) is not None},
+                )
+            )
+        except (OSError, ValueError, KeyError) as e:  # JSONDecodeError is a ValueError
+            why = f"missing {e}" if isinstance(e, KeyError) else str(e)
+            fail(f"{d} is not a readable ablation run directory ({why})")
+    return runs
+
+
+@app.command("findings")
+def findings_cmd(
+    study_dir: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--study-dir",
+            help="A study directory (data/ablations/<study>-<task>-<stamp>; repeatable; "
+            "default: every one in the workspace).",
+        ),
+    ] = None,
+    readme: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also rewrite this file's findings block (README.md) from the recorded numbers."
+        ),
+    ] = None,
+    out: Out = None,
+    json: Json = False,
+    no_track: NoTrack = False,
+) -> None:
+    """The paper's findings against the workspace's studies: per finding and task the paper's
+    number, ours with Wilson 95% CIs and seeds, the paired difference (bootstrap 95% CI),
+    whether the direction reproduces, the command that regenerates it and the runs it read.
+    Writes reports/FINDINGS.md (or into --out)."""
+    from crdagger import workspace
+    from crdagger.reports.findings import findings_markdown, findings_report, replace_readme_block
+
+    for d in study_dir or []:
+        if not (d / "state.json").is_file():
+            fail(f"{d} is not an ablation run directory (no state.json)")
+    if readme is not None and not readme.is_file():
+        fail(f"{readme} does not exist: --readme rewrites the findings block of an existing file")
+    runs = _study_runs(study_dir)
+    rep = _build(findings_report, runs)
+    md = (out if out is not None else workspace.reports_dir()) / "FINDINGS.md"
+    try:
+        md.parent.mkdir(parents=True, exist_ok=True)
+        md.write_text(findings_markdown(rep, str(workspace.root())) + "\n")
+        if readme is not None:
+            readme.write_text(_build(replace_readme_block, readme.read_text()))
+    except OSError as e:
+        rep.close()
+        fail(f"cannot write {e.filename}: {e.strerror}")
+    extra = {md.name: md} | ({readme.name: readme} if readme is not None else {})
+    # one report over every task: its MLflow run goes to an experiment of its own, "findings"
+    params = {"studies": [str(r.directory) for r in runs], "tasks": sorted({r.task for r in runs})}
+    _finish(rep, "findings", out, json, no_track, params, extra)
