@@ -14,11 +14,11 @@ stack (a tiny seeded base with a small random residual: the path evaluation spen
 
 from __future__ import annotations
 
-import hashlib
 import json
 
-import numpy as np
 import pytest
+from rollouts import digests as _digests
+from rollouts import tiny_stack, tiny_stack_models
 
 from crdagger.runtime.collect import CollectConfig, collect
 from crdagger.runtime.episode import RuntimeConfig
@@ -110,57 +110,14 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
 }
 
 
-def _digest_stream(fields: dict[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    for name in sorted(fields):
-        a = np.ascontiguousarray(fields[name])
-        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()[:16]
-
-
-def _digests(rec) -> dict[str, str]:
-    out = {name: _digest_stream(fields) for name, fields in sorted(rec.streams.items())}
-    meta = {k: v for k, v in rec.meta.items() if k != "wall_time_s"}  # the only clock reading
-    out["meta"] = hashlib.sha256(
-        json.dumps(meta, sort_keys=True, default=repr).encode()
-    ).hexdigest()[:16]
-    return out
-
-
 def _stack_episode(task):
     """2 s of a seeded, untrained base + residual stack (both networks tiny; the residual's
     output layer scaled down so its deltas stay small and the controller never faults)."""
-    import torch
-
-    from crdagger import geometry
-    from crdagger.policies.base import BasePolicy
-    from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
-    from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
-    from crdagger.policies.residual_runner import ResidualRunner, ResidualTiming
     from crdagger.runtime.episode import run_episode
-    from crdagger.runtime.stack import PolicyStack
 
-    torch.manual_seed(0)
+    base, residual = tiny_stack_models(task)
+    stack = tiny_stack(base, residual, base_seed=1, residual_seed=4, seed=3)
     case = task.test_case(0)
-    base = DiffusionPolicy(
-        DiffusionConfig(
-            obs_dim=task.obs_dim, down_dims=(16, 32), encoder_hidden=(32,), embed_dim=16
-        )
-    )
-    physics = task.make_physics(case)
-    task.reset(physics, np.random.default_rng(0))
-    obs = np.stack([task.observe(physics, np.random.default_rng(k)) for k in range(8)])
-    obs = torch.tensor(obs, dtype=torch.float32)[:, None].repeat(1, 2, 1)
-    p9 = torch.tensor(geometry.matrix_to_pose9(physics.robot.tcp_pose()), dtype=torch.float32)
-    base.fit_normalizers(obs, p9 + 0.002 * torch.randn(64, 32, 9))
-    res = CompliantResidualPolicy(ResidualConfig(embed_dim=16))
-    with torch.no_grad():
-        res.head[-1].weight.mul_(0.01)
-        res.head[-1].bias.zero_()
-        res.action_mean.copy_(torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0] + [0.0] * 6))
-    runner = ResidualRunner(res.eval(), ResidualTiming(lookahead_s=0.028), seed=4)
-    stack = PolicyStack(BasePolicy(base.eval(), seed=1), runner, seed=3)
     return run_episode(task, case, stack, seed=3, config=RuntimeConfig(duration_s=2.0))
 
 

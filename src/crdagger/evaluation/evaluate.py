@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from crdagger.runtime.episode import EpisodeRecording, RuntimeConfig, run_episode
+from crdagger.runtime.episode import EpisodeRecording, Rollout, RuntimeConfig, run_lockstep
 from crdagger.runtime.policies import PolicyFactory, PolicySpec
 
 
@@ -29,12 +29,15 @@ class EvalConfig:
     seed: the evaluation seed (observation noise, policy sampling).
     case_seed: a fresh test list from the test distribution instead of the fixed one.
     workers: worker processes (1 = run here).
+    batch: episodes each process runs in lockstep, their network calls batched
+        (:func:`crdagger.runtime.episode.run_lockstep`); 1 = one after another, as before.
     """
 
     episodes: int | None = None
     seed: int = 0
     case_seed: int | None = None
     workers: int = 1
+    batch: int = 1
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self):
@@ -42,6 +45,8 @@ class EvalConfig:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.batch < 1:
+            raise ValueError(f"batch must be >= 1, got {self.batch}")
 
 
 @dataclass
@@ -95,13 +100,13 @@ def plan(task, cfg: EvalConfig) -> list[tuple[object, int]]:
 
 def _run_chunk(args) -> list[EpisodeRecording]:
     """Worker entry point: one torch thread, its own task and loaded checkpoints."""
-    task_name, spec, items, runtime = args
+    task_name, spec, items, runtime, batch = args
     import torch
 
     from crdagger.sim.tasks import get_task
 
     torch.set_num_threads(1)
-    return list(_iter_chunk(get_task(task_name), spec, items, runtime))
+    return list(_iter_chunk(get_task(task_name), spec, items, runtime, batch))
 
 
 def evaluate(
@@ -125,27 +130,32 @@ def evaluate(
             on_episode(j, rec)
 
     if cfg.workers == 1:
-        for j, rec in enumerate(_iter_chunk(task, spec, items, cfg.runtime)):
+        for j, rec in enumerate(_iter_chunk(task, spec, items, cfg.runtime, cfg.batch)):
             take(j, rec)
     else:
         import multiprocessing as mp
 
         chunks = [items[w :: cfg.workers] for w in range(cfg.workers)]
         with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as ex:
-            parts = list(ex.map(_run_chunk, [(task.name, spec, ch, cfg.runtime) for ch in chunks]))
+            args = [(task.name, spec, ch, cfg.runtime, cfg.batch) for ch in chunks]
+            parts = list(ex.map(_run_chunk, args))
         for j in range(len(items)):
             take(j, parts[j % cfg.workers][j // cfg.workers])
     res.wall_s = time.perf_counter() - t0
     return res
 
 
-def _iter_chunk(task, spec, items, runtime):
+def _iter_chunk(task, spec, items, runtime, batch: int = 1):
+    """The chunk's rollouts, ``batch`` at a time in lockstep, yielded in order."""
     factory = PolicyFactory(task, spec)
-    for case_json, seed in items:
-        case = task.case_from_json(case_json)
-        rec = run_episode(task, case, factory(case, seed), seed=seed, config=runtime, mode="none")
-        rec.meta["policy"] = spec.label
-        yield rec
+    for b in range(0, len(items), batch):
+        rollouts = []
+        for case_json, seed in items[b : b + batch]:
+            case = task.case_from_json(case_json)
+            rollouts.append(Rollout(case, factory(case, seed), seed, mode="none"))
+        for rec in run_lockstep(task, rollouts, runtime):
+            rec.meta["policy"] = spec.label
+            yield rec
 
 
 def evaluate_arms(

@@ -3,9 +3,9 @@
 Per control tick (2 ms)::
 
     obs      = task.observe(...)            every 1/obs_rate_hz (10 Hz): the policy's input
-    T_ref, w_ref = policy.act(t, physics, obs)   (the expert: every tick; later the base policy
-                                             at 1 Hz fills a command buffer and the residual at
-                                             50 Hz adds deltas — see ``_references``)
+    T_ref, w_ref = policy.act(t, physics, obs)   (the expert: every tick; a policy stack: the
+                                             base re-plans at ~1 Hz into a command buffer, the
+                                             residual adds deltas at 50 Hz; runtime/stack.py)
     human    = human.act(t, physics)        optional wrench on the handle (world frame)
     w        = robot.wrist_wrench()         contact + human, TCP frame
     T_cmd    = controller.step(T_ref, w, w_ref)
@@ -209,6 +209,20 @@ def _json(x):
     raise TypeError(type(x).__name__)
 
 
+@dataclass
+class Rollout:
+    """One episode to run: ``case`` and ``policy`` (its own, fresh state), the ``seed`` of its
+    observation noise, an optional ``human``, the correction ``mode`` recorded in the metadata
+    and optionally a compiled ``physics`` of ``case`` to reuse."""
+
+    case: Case
+    policy: Policy
+    seed: int
+    human: Human | None = None
+    mode: str = "expert"
+    physics: TaskPhysics | None = None
+
+
 def run_episode(
     task: Task,
     case: Case,
@@ -228,9 +242,63 @@ def run_episode(
         human: optional simulated human on the handle.
         mode: the correction mode recorded in the metadata (``expert``, ``none``, ``delta``...).
     """
-    import mujoco
+    return run_lockstep(task, [Rollout(case, policy, seed, human, mode, physics)], config)[0]
+
+
+def run_lockstep(
+    task: Task, rollouts: list[Rollout], config: RuntimeConfig | None = None
+) -> list[EpisodeRecording]:
+    """Run several episodes of ``task`` in lockstep, one control tick of each in turn, and
+    return their recordings in order.
+
+    Why: each episode's physics and controller stay its own, but the policies are asked for
+    their references together every tick, so policy stacks sharing one base (and residual)
+    batch their network calls (:func:`crdagger.runtime.stack.step_stacks`); inference at
+    batch one is latency-bound, and a batch of 16 costs about as much as 5 single calls.
+    A single episode is a lockstep of one: the same code, bit for bit. An episode that ends
+    leaves the batch; the others go on. ``wall_time_s`` of an episode is its start to its
+    end, shared with the batch it ran in.
+    """
+    from crdagger.runtime.stack import PolicyStack, step_stacks
 
     cfg = config or RuntimeConfig()
+    runs = [_episode_ticks(task, r, cfg) for r in rollouts]
+    pending = {i: next(run) for i, run in enumerate(runs)}  # (t, physics, obs) of the next tick
+    out: list[EpisodeRecording | None] = [None] * len(runs)
+    policies = [r.policy for r in rollouts]
+    while pending:
+        live = list(pending)
+        stacks = [i for i in live if isinstance(policies[i], PolicyStack)]
+        refs = {}
+        if stacks:
+            t = pending[stacks[0]][0]  # every live episode is at the same tick
+            got = step_stacks(
+                [policies[i] for i in stacks],
+                t,
+                [pending[i][1] for i in stacks],
+                [pending[i][2] for i in stacks],
+            )
+            refs = dict(zip(stacks, got, strict=True))
+        for i in live:
+            ref = refs.get(i)
+            if ref is None:
+                t, physics, obs = pending[i]
+                ref = policies[i].act(t, physics, obs)
+            try:
+                pending[i] = runs[i].send(ref)
+            except StopIteration as done:
+                out[i] = done.value
+                del pending[i]
+    return out  # type: ignore[return-value]
+
+
+def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
+    """The episode as a generator: yields ``(t, physics, obs)`` before each control tick,
+    receives the policy's ``(T_ref, wrench_ref)`` for it, returns the recording."""
+    import mujoco
+
+    r = rollout
+    case, policy, seed, human, mode, physics = r.case, r.policy, r.seed, r.human, r.mode, r.physics
     wall0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     if physics is None or physics.case != case:
@@ -295,7 +363,7 @@ def run_episode(
             if camera is not None:
                 frames[k_obs] = physics.episode["image"] = camera.render()
             k_obs += 1
-        T_ref, w_ref = _references(policy, t, physics, obs)
+        T_ref, w_ref = yield t, physics, obs
         if human is not None:
             human.observe_reference(T_ref)
             wh, pressed = human.act(t, physics)
@@ -404,10 +472,3 @@ def run_episode(
         meta["injected_faults"] = dict(robot.fault_counts)
     del model
     return EpisodeRecording(streams=streams, meta=meta)
-
-
-def _references(policy: Policy, t: float, physics: TaskPhysics, obs: np.ndarray):
-    """Where the policy stack plugs in. Today: one policy queried every tick (the expert).
-    Later: the base policy re-plans at ~1 Hz into a TimedPoseBuffer read here every tick, and
-    the residual (50 Hz) adds its delta pose and target wrench on top."""
-    return policy.act(t, physics, obs)

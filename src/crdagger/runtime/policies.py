@@ -91,8 +91,13 @@ class PolicyFactory:
             return task.expert(
                 case, np.random.default_rng(seed + 1), source="observed", use_force=False
             )
+        from crdagger.policies.base import BasePolicy
+        from crdagger.policies.residual_runner import ResidualRunner
         from crdagger.runtime.stack import PolicyStack
 
-        if self._residual is not None:
-            self._residual.reset(seed)
-        return PolicyStack(self._base, self._residual, seed=seed)
+        # Each episode its own state (observation history, noise generators) over the shared
+        # networks, so episodes can run side by side (runtime.episode.run_lockstep).
+        b, r = self._base, self._residual
+        base = BasePolicy(b.model, b.info, seed, b.num_inference_steps)
+        residual = None if r is None else ResidualRunner(r.model, r.timing, seed, r.info)
+        return PolicyStack(base, residual, seed=seed)

@@ -1,0 +1,119 @@
+"""Episodes in lockstep (runtime.episode.run_lockstep): an episode run beside others records
+what it records alone. Scripted policies (no network) must match bit for bit whatever shares
+the batch; policy stacks batch their network calls, so their episodes match to float32
+rounding of the batched products, and a batch of one is the plain episode bit for bit (the
+determinism digests, tests/runtime/test_determinism.py, run through the same code)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rollouts import digests, tiny_stack, tiny_stack_models
+
+from crdagger.evaluation.evaluate import EvalConfig, evaluate
+from crdagger.runtime.episode import Rollout, RuntimeConfig, run_episode, run_lockstep
+from crdagger.runtime.policies import PolicySpec
+from crdagger.sim.tasks import get_task
+
+
+def _scripted(task, j: int, policy: str):
+    case = task.test_case(j)
+    rng = np.random.default_rng(100 + j)
+    source = "privileged" if policy == "expert" else "observed"
+    return Rollout(case, task.expert(case, rng, source=source, use_force=False), seed=7 + j)
+
+
+def test_scripted_episodes_in_lockstep_match_their_solo_runs_bit_for_bit():
+    task = get_task("gear-insert")
+    cfg = RuntimeConfig(duration_s=1.5)
+    # Different cases, seeds and policies side by side.
+    make = [(0, "expert"), (1, "degraded-expert"), (2, "expert")]
+    together = run_lockstep(task, [_scripted(task, j, p) for j, p in make], cfg)
+    for (j, p), rec in zip(make, together, strict=True):
+        r = _scripted(task, j, p)
+        alone = run_episode(task, r.case, r.policy, r.seed, config=cfg)
+        assert digests(rec) == digests(alone), (j, p)
+
+
+def test_episodes_of_different_lengths_leave_the_batch_and_the_rest_go_on():
+    task = get_task("gear-insert")
+    long_cfg = RuntimeConfig(duration_s=task.config.duration_s)
+    ro = [_scripted(task, 0, "expert"), _scripted(task, 1, "expert")]
+    recs = run_lockstep(task, ro, long_cfg)
+    lengths = [len(r.streams["robot"]["t"]) for r in recs]
+    assert all(r.success for r in recs)  # the expert finishes and settles before the timeout
+    assert lengths[0] != lengths[1]
+    for j, rec in enumerate(recs):
+        r = _scripted(task, j, "expert")
+        assert digests(rec) == digests(run_episode(task, r.case, r.policy, r.seed, config=long_cfg))
+
+
+TOLERANCES = [
+    ("robot", "t", 0.0),
+    ("robot", "pose_meas", 5e-5),
+    ("robot", "pose_cmd", 5e-5),
+    ("robot", "wrench_contact", 5e-3),
+    ("base_commands", "t", 0.0),
+    ("base_commands", "poses", 2e-4),
+    ("residual", "t", 0.0),
+    ("residual", "action", 1e-5),
+]
+
+
+def test_policy_stacks_in_lockstep_batch_their_calls_and_match_solo_to_rounding():
+    task = get_task("gear-insert")
+    base, residual = tiny_stack_models(task)
+    cfg = RuntimeConfig(duration_s=1.5)
+
+    def rollouts():
+        return [
+            Rollout(task.test_case(j), tiny_stack(base, residual, j, 10 + j, 20 + j), seed=30 + j)
+            for j in range(3)
+        ]
+
+    together_ro = rollouts()
+    together = run_lockstep(task, together_ro, cfg)
+    for j, rec in enumerate(together):
+        solo_ro = rollouts()[j]
+        alone = run_episode(task, solo_ro.case, solo_ro.policy, solo_ro.seed, config=cfg)
+        a, b = rec.streams, alone.streams
+        assert together_ro[j].policy.n_base_calls == solo_ro.policy.n_base_calls > 1
+        assert together_ro[j].policy.n_residual_calls == solo_ro.policy.n_residual_calls > 10
+        # Measured: poses within ~4 um, plans within ~2e-5, wrenches within ~0.7 mN.
+        for stream, field, tol in TOLERANCES:
+            np.testing.assert_allclose(a[stream][field], b[stream][field], atol=tol, rtol=0)
+            assert a[stream][field].shape == b[stream][field].shape
+        # Each episode kept its own noise: the plans of different episodes differ.
+    p0 = together[0].streams["base_commands"]["poses"]
+    p1 = together[1].streams["base_commands"]["poses"]
+    assert not np.allclose(p0, p1)
+
+
+def test_a_batch_of_one_is_the_plain_episode_for_a_stack():
+    task = get_task("gear-insert")
+    base, residual = tiny_stack_models(task)
+    cfg = RuntimeConfig(duration_s=1.0)
+    a = run_lockstep(
+        task, [Rollout(task.test_case(1), tiny_stack(base, residual, 1, 2, 3), 4)], cfg
+    )
+    b = run_episode(task, task.test_case(1), tiny_stack(base, residual, 1, 2, 3), 4, config=cfg)
+    assert digests(a[0]) == digests(b)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_evaluation_in_batches_gives_the_same_rollouts_for_scripted_policies(workers):
+    task = get_task("gear-insert")
+    spec = PolicySpec(base="degraded-expert")
+    rt = RuntimeConfig(duration_s=1.0)
+    one = evaluate(task, spec, EvalConfig(episodes=5, seed=3, runtime=rt))
+    got = []
+    batched = evaluate(
+        task,
+        spec,
+        EvalConfig(episodes=5, seed=3, runtime=rt, batch=2, workers=workers),
+        on_episode=lambda j, rec: got.append((j, rec.meta["seed"])),
+    )
+    assert batched.results == one.results and batched.case_index == one.case_index
+    assert [j for j, _ in got] == list(range(5))
+    with pytest.raises(ValueError, match="batch"):
+        EvalConfig(batch=0)
