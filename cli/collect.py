@@ -105,6 +105,20 @@ def collect(
             help="lowdim (the task's noisy pose estimates) or image (also the wrist camera's RGB frames at the observation rate, an `image` stream; needs offscreen GL: MUJOCO_GL=egl or osmesa).",
         ),
     ] = "lowdim",
+    interactive: Annotated[
+        bool,
+        typer.Option(
+            "--interactive",
+            help="You correct, in the MuJoCo viewer at real time (delta, takeover or offline; needs a display). Space toggles the correction button, Enter ends an episode, Delete discards it. Stored with correction_source person.",
+        ),
+    ] = False,
+    device: Annotated[
+        str,
+        typer.Option(
+            "--device",
+            help="With --interactive: viewer (Ctrl+right-drag the handle), keyboard (keypad nudges) or spacemouse (pip install -e '.[spacemouse]').",
+        ),
+    ] = "viewer",
     json: Annotated[
         bool, typer.Option("--json", help="Print machine-readable output only.")
     ] = False,
@@ -143,12 +157,15 @@ def collect(
         t = get_task(task)
     except KeyError as e:
         fail(str(e.args[0]))
+    if interactive:
+        _check_interactive(mode, device, whole_episode)
     pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
     try:
         out = out or workspace.new_store_path(t.name, KIND[mode])
     except OSError as e:
         fail(f"cannot create a store under {workspace.data_dir()}: {e.strerror or e}")
-    summary, ids, payload = _run(
+    run = _run_interactive if interactive else _run
+    summary, ids, payload = run(
         t,
         mode,
         pol,
@@ -163,6 +180,7 @@ def collect(
         json,
         faults,
         obs,
+        device,
     )
     if json:
         print_json(payload)
@@ -184,6 +202,9 @@ def collect(
         )
     if payload["faulted"]:
         extra += f", {payload['faulted']} faulted (stored flagged; see `crdagger data info`)"
+    if interactive:
+        rtf = payload["realtime_factor"]
+        extra += f", {payload['discarded']} discarded" + (f", real time {rtf:.2f}x" if rtf else "")
     console.print(f"{len(ids)} episodes in {summary.wall_s:.1f} s{extra} → {out}")
 
 
@@ -202,6 +223,7 @@ def _run(
     json,
     faults=None,
     obs="lowdim",
+    device=None,
 ):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -299,3 +321,115 @@ def _count_faulted(out, ids) -> int:
 
     store = EpisodeStore.open(out)
     return sum(store.meta(i).fault is not None for i in ids)
+
+
+def _check_interactive(mode: str, device: str, whole_episode: int) -> None:
+    """Before any store exists: the mode, the device and a display to open the viewer on."""
+    from crdagger.human.devices import DEVICES
+    from crdagger.human.interactive import display_error
+    from crdagger.runtime.interactive import INTERACTIVE_MODES
+
+    if mode not in INTERACTIVE_MODES:
+        fail(f"--interactive corrects in {', '.join(INTERACTIVE_MODES)} mode, not {mode!r}")
+    if device not in DEVICES:
+        fail(f"unknown --device {device!r}; valid: {', '.join(DEVICES)}")
+    if whole_episode:
+        fail("--whole-episode is the simulated human's; with --interactive you press the button")
+    problem = display_error()
+    if problem:
+        fail(problem)
+
+
+def _run_interactive(
+    t, mode, pol, residual, episodes, whole_episode, out, seed, cases, case_seed, no_track,
+    json, faults=None, obs="lowdim", device="viewer",
+):  # fmt: skip
+    """``_run`` with a person at ``device`` (:func:`crdagger.runtime.interactive.collect_interactive`)."""
+    import numpy as np
+
+    from crdagger.data.errors import StoreError
+    from crdagger.human.cues import cue_for
+    from crdagger.human.devices import make_device
+    from crdagger.runtime.collect import CollectConfig
+    from crdagger.runtime.episode import RuntimeConfig
+    from crdagger.runtime.interactive import collect_interactive
+    from crdagger.tracking import get_tracker
+    from crdagger.tracking.step import log_collect, log_episode, log_policy, open_step, wrote_store
+
+    try:
+        cfg = CollectConfig(
+            mode=mode,
+            policy=pol,
+            residual=residual,
+            episodes=episodes,
+            cases=cases,
+            seed=seed,
+            case_seed=case_seed,
+            runtime=RuntimeConfig(faults=faults, obs=obs),
+        )
+    except ValueError as e:
+        fail(str(e))
+    caps = cue_for(t).human
+    params = {
+        "task": t.name,
+        "mode": mode,
+        "policy": cfg.spec.label,
+        "policy_path": pol,
+        "residual": residual,
+        "episodes": episodes,
+        "cases": cfg.cases,
+        "case_seed": case_seed,
+        "seed": seed,
+        "obs": obs,
+        "interactive": True,
+        "device": device,
+    }
+    tracker = get_tracker(no_track=no_track)
+    with open_step(
+        tracker, "collect", t.name, name=f"collect-{mode}-{t.name}-person", params=params
+    ) as mlrun:
+        log_policy(mlrun, pol, residual)
+        if not json:
+            console.print(
+                f"{t.name}: {mode} by a person with the {device}: Space toggles the correction "
+                "button, Enter ends an episode, Delete discards it, closing the window stops."
+            )
+        try:
+            res = collect_interactive(
+                t,
+                cfg,
+                out,
+                lambda keys, session: make_device(device, keys, session, caps),
+                on_episode=lambda i, rec: log_episode(mlrun, i, rec),
+            )
+        except (StoreError, OSError) as e:
+            fail(f"cannot write store {out}: {e}")
+        except (RuntimeError, ValueError) as e:
+            fail(str(e))
+        log_collect(mlrun, res.summary)
+        wrote_store(mlrun, out)
+    summary, ids = res.summary, res.ids
+    rtf = float(np.median(res.rtf)) if res.rtf else None
+    payload = {
+        "task": t.name,
+        "mode": mode,
+        "policy": "person" if mode == "offline" else cfg.spec.label,
+        "cases": cfg.cases,
+        "episodes": len(ids),
+        "store": str(out),
+        "episode_ids": ids,
+        "faulted": _count_faulted(out, ids),
+        "wall_s": summary.wall_s,
+        "corrections_per_episode": summary.corrections,
+        "rollouts_observed": summary.rollouts_observed,
+        "failures_found": summary.failures_found,
+        "correction_source": "person",
+        "device": device,
+        "discarded": res.discarded,
+        "realtime_factor": rtf,
+        "stages": {
+            s: {"success": k, "n": n, "rate": k / n, "ci95": [lo, hi]}
+            for s, (k, n, lo, hi) in summary.rates().items()
+        },
+    }
+    return summary, ids, payload

@@ -63,6 +63,8 @@ class ViewerSession:
 
     def __init__(self, keys: Keys):
         self.keys = keys
+        self.key_callback = keys.on_key
+        """What the viewer calls with each pressed key's GLFW code."""
         self.handle = None
         self._physics = None
         self._camera: tuple | None = None
@@ -77,7 +79,7 @@ class ViewerSession:
         self.handle = mujoco.viewer.launch_passive(
             physics.model,
             physics.data,
-            key_callback=self.keys.on_key,
+            key_callback=self.key_callback,
             show_left_ui=False,
             show_right_ui=False,
         )

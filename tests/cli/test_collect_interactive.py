@@ -1,0 +1,267 @@
+"""``crdagger collect --interactive`` (issue 17 item 1): a person corrects in the MuJoCo viewer.
+
+Without a display: the clear error, and the collection loop with a scripted device (the same
+code path as a person's, without the window). Under Xvfb (Debian's ``xvfb``; skipped only where
+it is absent): the real viewer, a perturbation set through the viewer's own perturbation state,
+the button pressed through the key callback, the stored correction checked, a screenshot."""
+
+import os
+import shutil
+import struct
+import subprocess
+
+import mujoco
+import numpy as np
+import pytest
+from textutil import plain
+from typer.testing import CliRunner
+
+from crdagger import geometry
+from crdagger.cli.main import app
+from crdagger.data.store import EpisodeStore
+from crdagger.human.devices import KEY_DELETE, KEY_SPACE, ScriptedDevice, ViewerMouse
+from crdagger.runtime.collect import CollectConfig, plan_cases
+from crdagger.runtime.episode import RuntimeConfig, run_episode
+from crdagger.runtime.interactive import collect_interactive
+from crdagger.runtime.policies import PolicyFactory
+from crdagger.sim.tasks import get_task
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def gear():
+    return get_task("gear-insert")
+
+
+def _cfg(mode="delta", episodes=2, duration_s=0.6):
+    return CollectConfig(
+        mode=mode,
+        policy="degraded-expert",
+        episodes=episodes,
+        cases="test",
+        runtime=RuntimeConfig(duration_s=duration_s),
+    )
+
+
+def test_interactive_without_a_display_names_display_and_xvfb(monkeypatch, tmp_path):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "s.zarr"
+    r = runner.invoke(
+        app, ["collect", "--interactive", "--policy", "degraded-expert", "--out", str(out)]
+    )
+    assert r.exit_code == 2
+    text = plain(r.output)
+    assert "DISPLAY is not set" in text and "xvfb-run" in text
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["--device", "joystick"],
+            "unknown --device 'joystick'; valid: viewer, keyboard, spacemouse",
+        ),
+        (["--mode", "expert"], "--interactive corrects in delta, takeover, offline mode"),
+        (["--whole-episode", "1"], "--whole-episode is the simulated human's"),
+    ],
+)
+def test_interactive_bad_options_are_clear_errors(args, message, tmp_path):
+    r = runner.invoke(
+        app,
+        ["collect", "--interactive", "--policy", "degraded-expert", "--out", str(tmp_path / "s")]
+        + args,
+    )
+    assert r.exit_code == 2 and message in plain(r.output)
+
+
+def test_scripted_person_episodes_are_stored_as_person_corrections(gear, tmp_path):
+    """The interactive loop without the window: Space at 0.2 s with a push is stored as a
+    correction from that tick; an episode where Delete is pressed is not stored at all."""
+    push = np.array([0.0, 4.0, 0.0, 0.0, 0.0, 0.0])
+    episode = {"n": 0}
+
+    def make_device(keys, session):
+        assert session is None
+
+        def script(t):
+            if t == 0.0:
+                episode["n"] += 1
+            if episode["n"] == 2 and t >= 0.1:
+                keys.on_key(KEY_DELETE)
+            if abs(t - 0.2) < 1e-9:
+                keys.on_key(KEY_SPACE)
+            held = keys.take_button()
+            return (push if held else np.zeros(6)), held
+
+        return ScriptedDevice(script, rate_hz=200.0)
+
+    path = tmp_path / "person.zarr"
+    res = collect_interactive(gear, _cfg(episodes=3), path, make_device, viewer=False)
+    assert res.discarded == 1 and len(res.ids) == 2
+    store = EpisodeStore.open(path)
+    assert len(store) == 2
+    for i in store.episode_ids:
+        meta = store.meta(i)
+        assert meta.correction_mode == "delta"
+        assert meta.extra["correction_source"] == "person"
+        assert meta.extra["input_device"] == "scripted"
+        # Real time: never faster than simulated time (paced every 16 ms).
+        assert meta.wall_time_s >= 0.6 - 0.016
+        b = store.read(i, "buttons")
+        assert b["t"][0] == pytest.approx(0.2, abs=1e-12) and b["state"][0] == 1
+        hw = store.read(i, "human_wrench")
+        k = int(round(0.2 / 0.002))
+        assert np.abs(hw["wrench"][k - 1]).max() == 0.0 and np.linalg.norm(hw["wrench"][k]) > 3.9
+
+
+def test_every_discarded_episode_leaves_no_store(gear, tmp_path):
+    def make_device(keys, session):
+        return ScriptedDevice(lambda t: (keys.on_key(KEY_DELETE), (np.zeros(6), False))[1])
+
+    path = tmp_path / "none.zarr"
+    with pytest.raises(RuntimeError, match="no episode kept"):
+        collect_interactive(gear, _cfg(episodes=1, duration_s=0.3), path, make_device, viewer=False)
+    assert not path.exists()
+
+
+# -- under Xvfb ----------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def xvfb(monkeypatch, tmp_path):
+    """A virtual screen for this test (Debian's xvfb); DISPLAY points at it."""
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is missing (apt-get install xvfb; .ci/run installs it)")
+    r, w = os.pipe()
+    proc = subprocess.Popen(
+        ["Xvfb", "-displayfd", str(w), "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+        pass_fds=(w,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    os.close(w)
+    with os.fdopen(r) as f:
+        display = f.readline().strip()
+    monkeypatch.setenv("DISPLAY", f":{display}")
+    yield f":{display}"
+    import glfw
+
+    # Let go of the X connection the viewer's GLFW opened before the server goes away (Xlib
+    # exits the process on a lost connection).
+    glfw.terminate()
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+def _screenshot(path) -> np.ndarray:
+    """The root window as (H, W, 3) uint8, through ``xwd`` (x11-apps) if present."""
+    subprocess.run(["xwd", "-root", "-silent", "-out", str(path)], check=True, timeout=20)
+    raw = path.read_bytes()
+    # XWD: a big-endian header of 25 uint32 (size, ..., width [4], height [5], ...,
+    # bits_per_pixel [11], bytes_per_line [12], ..., ncolors [19]), a colormap, then the rows.
+    hdr = struct.unpack(">25I", raw[:100])
+    width, height, bpp, bpl, ncolors = hdr[4], hdr[5], hdr[11], hdr[12], hdr[19]
+    data = np.frombuffer(raw, np.uint8, count=height * bpl, offset=hdr[0] + 12 * ncolors)
+    px = bpp // 8
+    return data.reshape(height, bpl)[:, : width * px].reshape(height, width, px)[..., :3]
+
+
+class _ScriptedPerson:
+    """A person's hand on the mouse and Space bar, scripted: at ``t_grab`` a Ctrl+right-drag
+    on the handle is set in the viewer's own perturbation state (``viewer.perturb``: select,
+    active, refselpos, as the viewer's mouse handler sets them) 2 cm along +y of where it was
+    grabbed; at ``t_press`` Space goes through the viewer's key callback; both end at
+    ``t_release``. Reads go to the real :class:`ViewerMouse`."""
+
+    def __init__(self, keys, session, shot_path=None):
+        self.mouse = ViewerMouse(session.current, keys)
+        self.keys, self.session = keys, session
+        self.name, self.rate_hz, self.needs_hand_damping = "viewer", 200.0, True
+        self.t_grab, self.t_press, self.t_release, self.t_shot = 0.3, 0.31, 1.0, 0.8
+        self.shot_path, self.shot = shot_path, None
+        self.episode = 0
+
+    def reset(self, physics):
+        self.mouse.reset(physics)
+        self.episode += 1
+        self._grabbed = self._pressed = self._released = False
+
+    def read(self, t, physics):
+        v = self.session.current()
+        hid = physics.model.body("handle").id
+        if self.episode == 2 and t >= 0.2:
+            self.keys.on_key(KEY_DELETE)  # the second episode is discarded
+        if self.episode == 1:
+            if t >= self.t_grab and not self._grabbed:
+                with v.lock():
+                    p = v.perturb
+                    p.select, p.active = hid, int(mujoco.mjtPertBit.mjPERT_TRANSLATE)
+                    p.localpos[:] = 0.0
+                    p.refselpos[:] = physics.data.xpos[hid] + [0.0, 0.02, 0.0]
+                self._grabbed = True
+            if t >= self.t_press and not self._pressed:
+                self.session.key_callback(KEY_SPACE)
+                self._pressed = True
+            if t >= self.t_release and not self._released:
+                with v.lock():
+                    v.perturb.active = 0
+                self.session.key_callback(KEY_SPACE)
+                self._released = True
+            if self.shot_path is not None and self.shot is None and t >= self.t_shot:
+                self.shot = _screenshot(self.shot_path)
+        return self.mouse.read(t, physics)
+
+    def close(self):
+        pass
+
+
+@pytest.mark.skipif(shutil.which("xwd") is None, reason="xwd is missing (apt-get install x11-apps)")
+def test_viewer_drag_and_space_under_xvfb_store_a_person_correction(gear, xvfb, tmp_path):
+    persons = []
+
+    def make_device(keys, session):
+        persons.append(_ScriptedPerson(keys, session, tmp_path / "shot.xwd"))
+        return persons[0]
+
+    path = tmp_path / "viewer.zarr"
+    res = collect_interactive(gear, _cfg(episodes=2, duration_s=1.4), path, make_device)
+    person = persons[0]
+    assert res.discarded == 1 and len(res.ids) == 1 and not res.closed
+    store = EpisodeStore.open(path)
+    assert len(store) == 1
+    meta = store.meta(0)
+    assert meta.extra["correction_source"] == "person" and meta.extra["input_device"] == "viewer"
+    assert meta.wall_time_s >= 1.4 - 0.016  # paced: not faster than real time
+    # The correction segment starts at the first device sample after the key press.
+    b = store.read(0, "buttons")
+    assert list(b["state"]) == [1, 0]
+    assert 0.31 <= b["t"][0] <= 0.31 + 0.005 + 1e-9 and 1.0 <= b["t"][1] <= 1.0 + 0.005 + 1e-9
+    rob = store.read(0, "robot")
+    t = rob["t"]
+    during = (t > 0.45) & (t < 1.0)
+    # The handle sensor reads the person's push (wrist - contact = handle, TCP frame): the
+    # drag along +y, with the hand's damping against the robot's own motion.
+    handle = rob["wrench_wrist"] - rob["wrench_contact"]
+    T = geometry.pose7_to_matrix(rob["pose_meas"])
+    f_world = np.einsum("nij,nj->ni", T[:, :3, :3], handle[:, :3])
+    assert f_world[during, 1].mean() > 2.0  # the drag's spring, ~300 N/m x the 2 cm left
+    applied = store.read(0, "human_wrench")["wrench"]  # what was put on the handle
+    np.testing.assert_allclose(handle[during, :3], applied[during, :3], atol=0.3)
+    # ...and the robot moves compliantly with it: +y of the same episode without the person.
+    cfg = _cfg(episodes=2, duration_s=1.4)
+    case, seed = plan_cases(gear, cfg)[0]
+    alone = run_episode(
+        gear, case, PolicyFactory(gear, cfg.spec)(case, seed), seed=seed, config=cfg.runtime
+    )
+    p_alone = alone.streams["robot"]["pose_meas"]
+    n = min(len(p_alone), len(t))
+    dy = rob["pose_meas"][:n, 1] - p_alone[:n, 1]
+    assert dy[during[:n]].max() > 0.001
+    np.testing.assert_allclose(rob["pose_meas"][t[:n] < 0.3], p_alone[:n][t[:n] < 0.3], atol=1e-9)
+    # The window was drawn, not blank: the scene and the overlay differ from the background.
+    img = person.shot
+    assert img is not None and img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
+    assert res.rtf
