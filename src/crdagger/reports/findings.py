@@ -430,6 +430,9 @@ def _paired(run: StudyRun, arm: str, ref: str) -> dict[str, Any]:
         "losses": r["losses"],
         "mcnemar_p": r["mcnemar_p"],
         "runs": _runs(run, arms),
+        "_inputs": [
+            {**i, "role": f"{run.directory.name}/{i['role']}"} for i in rep.inputs
+        ],  # the stores read (lineage), taken off the row by findings_report
     }
 
 
@@ -600,10 +603,14 @@ def _headline(rows: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
 def findings_report(runs: Sequence[StudyRun]) -> Report:
     """The findings over ``runs`` (the workspace's study directories, oldest first).
 
-    Summary: ``rows`` (every row with its numbers, runs and command) and ``counts`` (rows per
-    verdict). Tables: ``headline`` (one line per row, for reading) and ``findings`` (the
-    numbers, flat)."""
+    Summary: ``rows`` (``<finding>:<task>`` -> the row with its numbers, runs and command, in
+    the paper's order) and ``counts`` (rows per verdict). Tables: ``headline`` (one line per
+    row, for reading) and ``findings`` (the numbers, flat). Inputs: every evaluation store
+    read, with its digest."""
     rows = findings_rows(runs)
+    inputs: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        inputs |= {i["path"]: i for i in r.pop("_inputs", [])}
     flat = []
     for r in rows:
         f = {k: v for k, v in r.items() if k not in ("arm_rate", "reference_rate", "runs")}
@@ -619,15 +626,11 @@ def findings_report(runs: Sequence[StudyRun]) -> Report:
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["reproduces"]] = counts.get(r["reproduces"], 0) + 1
-    inputs = [
-        {"role": run.study, "path": str(run.directory), "parent_run_id": run.parent_run_id}
-        for run in runs
-    ]
     return Report(
         name="findings",
-        summary={"rows": rows, "counts": counts},
+        summary={"rows": {f"{r['finding']}:{r['task']}": r for r in rows}, "counts": counts},
         tables={"headline": _headline(rows), "findings": pd.DataFrame(flat)},
-        inputs=inputs,
+        inputs=list(inputs.values()),
     )
 
 
@@ -645,7 +648,7 @@ def _md_table(df: pd.DataFrame) -> str:
 def findings_markdown(report: Report, workspace: str = "") -> str:
     """``FINDINGS.md``: the table, then per row its paper number, what an earlier session
     recorded, the command that regenerates it and the runs it read."""
-    rows = report.summary["rows"]
+    rows = list(report.summary["rows"].values())
     out = [
         "# Findings: the paper against this workspace",
         "",
