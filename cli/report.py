@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 app = typer.Typer(
     help="Reports: velocity smoothness, distribution shift, stage-wise success, tracking error, "
-    "paired ablation comparisons.",
+    "paired ablation comparisons, the paper's findings.",
     no_args_is_help=True,
 )
 
