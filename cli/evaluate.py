@@ -50,6 +50,14 @@ def eval_command(
         typer.Option("--case-seed", help="Draw a fresh test list from the test distribution."),
     ] = None,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 2,
+    batch: Annotated[
+        int | None,
+        typer.Option(
+            "--batch",
+            help="Rollouts run in lockstep, their networks called once per tick for all "
+            "(default 10; results depend on it at float rounding; 1 = one at a time).",
+        ),
+    ] = None,
     base_arm: Annotated[
         bool,
         typer.Option(
@@ -83,7 +91,18 @@ def eval_command(
     try:
         out = out or workspace.new_store_path(t.name, "evaluations")
         payload = run_eval(
-            t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=json
+            t,
+            pol,
+            res,
+            episodes,
+            seed,
+            case_seed,
+            workers,
+            base_arm,
+            out,
+            no_track,
+            quiet=json,
+            batch=batch,
         )
     except (ValueError, RuntimeError) as e:
         fail(str(e))
@@ -114,7 +133,18 @@ def eval_command(
 
 
 def run_eval(
-    t, pol, res, episodes, seed, case_seed, workers, base_arm, out, no_track, quiet=False
+    t,
+    pol,
+    res,
+    episodes,
+    seed,
+    case_seed,
+    workers,
+    base_arm,
+    out,
+    no_track,
+    quiet=False,
+    batch=None,
 ) -> dict:
     """Evaluate and store; returns the JSON payload."""
     from rich.progress import Progress
@@ -127,7 +157,8 @@ def run_eval(
     specs = [PolicySpec(pol, res)]
     if res is not None and base_arm:
         specs.append(PolicySpec(pol))
-    cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers)
+    size = {} if batch is None else {"batch": batch}  # None: the evaluation's default
+    cfg = EvalConfig(episodes=episodes, seed=seed, case_seed=case_seed, workers=workers, **size)
     n = episodes or len(t.test_cases(case_seed=case_seed))
     params = {
         "task": t.name,
@@ -137,6 +168,7 @@ def run_eval(
         "seed": seed,
         "case_seed": case_seed,
         "workers": workers,
+        "batch": cfg.batch,
     }
     with open_step(get_tracker(no_track=no_track), "eval", t.name, params=params) as mlrun:
         log_policy(mlrun, pol, res)

@@ -105,7 +105,7 @@ def test_evaluation_in_batches_gives_the_same_rollouts_for_scripted_policies(wor
     task = get_task("gear-insert")
     spec = PolicySpec(base="degraded-expert")
     rt = RuntimeConfig(duration_s=1.0)
-    one = evaluate(task, spec, EvalConfig(episodes=5, seed=3, runtime=rt))
+    one = evaluate(task, spec, EvalConfig(episodes=5, seed=3, runtime=rt, batch=1))
     got = []
     batched = evaluate(
         task,
@@ -117,3 +117,40 @@ def test_evaluation_in_batches_gives_the_same_rollouts_for_scripted_policies(wor
     assert [j for j, _ in got] == list(range(5))
     with pytest.raises(ValueError, match="batch"):
         EvalConfig(batch=0)
+
+
+@pytest.mark.parametrize("mode", ["delta", "offline"])
+def test_collection_in_batches_records_what_it_records_one_at_a_time(mode):
+    """The simulated human is per episode: a delta batch stores the same corrections; offline
+    observation stops at the same failures and re-demonstrates the same cases."""
+    from crdagger.runtime.collect import CollectConfig, collect
+
+    task = get_task("gear-insert")
+    rt = RuntimeConfig(duration_s=2.0)
+
+    def run(batch):
+        recs, rollouts = [], []
+        cfg = CollectConfig(mode=mode, episodes=3, seed=5, batch=batch, runtime=rt)
+        cfg.max_rollouts = 5
+        summary = collect(
+            task,
+            cfg,
+            on_episode=lambda i, r: recs.append((i, digests(r))),
+            on_rollout=lambda j, r: rollouts.append((j, digests(r))),
+        )
+        return recs, rollouts, summary.corrections, summary.rollouts_observed
+
+    one, two = run(1), run(2)
+    assert one == two
+    assert [i for i, _ in one[0]] == [0, 1, 2]
+    if mode == "delta":
+        assert sum(one[2]) > 0  # the human did correct: the comparison is not of empty streams
+
+
+def test_collection_batch_defaults_to_one_for_scripted_policies():
+    from crdagger.runtime.collect import CollectConfig
+
+    assert CollectConfig(mode="delta").batch == 1
+    assert CollectConfig(mode="expert").batch == 1
+    with pytest.raises(ValueError, match="batch"):
+        CollectConfig(mode="delta", batch=0)

@@ -5,8 +5,9 @@ fresh list drawn from the same test distribution), and episode ``j`` always gets
 ``hash(eval seed, case seed, j)`` — so two methods evaluated with the same seed see identical
 perception biases and noise, and a result can be checked on fresh cases.
 
-Rollouts fan out over worker processes (``workers``; spawned, one torch thread each), and come
-back to the caller in case order, so the store written from them is deterministic.
+Rollouts run in lockstep batches (``batch``: their policy networks called once per tick for the
+whole batch), fan out over worker processes (``workers``; spawned, one torch thread each), and
+come back to the caller in case order, so the store written from them is deterministic.
 """
 
 from __future__ import annotations
@@ -21,6 +22,10 @@ import pandas as pd
 from crdagger.runtime.episode import EpisodeRecording, Rollout, RuntimeConfig, run_lockstep
 from crdagger.runtime.policies import PolicyFactory, PolicySpec
 
+DEFAULT_BATCH = 10
+"""Episodes in lockstep per batch. Measured (benchmarks/bench_rollouts.py): batching the
+networks of 10-16 episodes cuts the base's re-plan cost per episode about 3x."""
+
 
 @dataclass
 class EvalConfig:
@@ -29,15 +34,16 @@ class EvalConfig:
     seed: the evaluation seed (observation noise, policy sampling).
     case_seed: a fresh test list from the test distribution instead of the fixed one.
     workers: worker processes (1 = run here).
-    batch: episodes each process runs in lockstep, their network calls batched
-        (:func:`crdagger.runtime.episode.run_lockstep`); 1 = one after another, as before.
+    batch: episodes run in lockstep, their network calls batched
+        (:func:`crdagger.runtime.episode.run_lockstep`); 1 = one after another. The default
+        cuts the task's 20 fixed cases into two batches, one per core here.
     """
 
     episodes: int | None = None
     seed: int = 0
     case_seed: int | None = None
     workers: int = 1
-    batch: int = 1
+    batch: int = DEFAULT_BATCH
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self):
@@ -98,15 +104,17 @@ def plan(task, cfg: EvalConfig) -> list[tuple[object, int]]:
     return out
 
 
-def _run_chunk(args) -> list[EpisodeRecording]:
+def _run_batches(args) -> list[list[EpisodeRecording]]:
     """Worker entry point: one torch thread, its own task and loaded checkpoints."""
-    task_name, spec, items, runtime, batch = args
+    task_name, spec, batches, runtime = args
     import torch
 
     from crdagger.sim.tasks import get_task
 
     torch.set_num_threads(1)
-    return list(_iter_chunk(get_task(task_name), spec, items, runtime, batch))
+    task = get_task(task_name)
+    factory = PolicyFactory(task, spec)
+    return [_run_batch(task, spec, factory, b, runtime) for b in batches]
 
 
 def evaluate(
@@ -115,12 +123,17 @@ def evaluate(
     cfg: EvalConfig | None = None,
     on_episode: Callable[[int, EpisodeRecording], None] | None = None,
 ) -> EvalResult:
-    """Roll ``spec`` out on the test cases; ``on_episode(j, rec)`` in case order."""
+    """Roll ``spec`` out on the test cases; ``on_episode(j, rec)`` in case order.
+
+    The rollouts run ``cfg.batch`` at a time in lockstep; the batches are cut from the plan
+    before they are dealt to the workers, so what shares a batch (and so every result) depends
+    on the seed and the batch size, never on the number of workers."""
     import time
 
     cfg = cfg or EvalConfig()
     t0 = time.perf_counter()
     items = [(c.to_json(), s) for c, s in plan(task, cfg)]
+    batches = [items[b : b + cfg.batch] for b in range(0, len(items), cfg.batch)]
     res = EvalResult(spec.label, task.stages, [], [])
 
     def take(j, rec):
@@ -129,33 +142,36 @@ def evaluate(
         if on_episode is not None:
             on_episode(j, rec)
 
-    if cfg.workers == 1:
-        for j, rec in enumerate(_iter_chunk(task, spec, items, cfg.runtime, cfg.batch)):
-            take(j, rec)
+    def done(recs):
+        for rec in recs:
+            take(len(res.results), rec)
+
+    workers = min(cfg.workers, len(batches))
+    if workers == 1:
+        factory = PolicyFactory(task, spec)
+        for b in batches:
+            done(_run_batch(task, spec, factory, b, cfg.runtime))
     else:
         import multiprocessing as mp
 
-        chunks = [items[w :: cfg.workers] for w in range(cfg.workers)]
-        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as ex:
-            args = [(task.name, spec, ch, cfg.runtime, cfg.batch) for ch in chunks]
-            parts = list(ex.map(_run_chunk, args))
-        for j in range(len(items)):
-            take(j, parts[j % cfg.workers][j // cfg.workers])
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            args = [(task.name, spec, batches[w::workers], cfg.runtime) for w in range(workers)]
+            parts = list(ex.map(_run_batches, args))
+        for i in range(len(batches)):
+            done(parts[i % workers][i // workers])
     res.wall_s = time.perf_counter() - t0
     return res
 
 
-def _iter_chunk(task, spec, items, runtime, batch: int = 1):
-    """The chunk's rollouts, ``batch`` at a time in lockstep, yielded in order."""
-    factory = PolicyFactory(task, spec)
-    for b in range(0, len(items), batch):
-        rollouts = []
-        for case_json, seed in items[b : b + batch]:
-            case = task.case_from_json(case_json)
-            rollouts.append(Rollout(case, factory(case, seed), seed, mode="none"))
-        for rec in run_lockstep(task, rollouts, runtime):
-            rec.meta["policy"] = spec.label
-            yield rec
+def _run_batch(task, spec, factory, items, runtime) -> list[EpisodeRecording]:
+    rollouts = []
+    for case_json, seed in items:
+        case = task.case_from_json(case_json)
+        rollouts.append(Rollout(case, factory(case, seed), seed, mode="none"))
+    recs = run_lockstep(task, rollouts, runtime)
+    for rec in recs:
+        rec.meta["policy"] = spec.label
+    return recs
 
 
 def evaluate_arms(

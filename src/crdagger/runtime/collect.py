@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crdagger.runtime.episode import EpisodeRecording, RuntimeConfig, run_episode
-from crdagger.runtime.policies import PolicyFactory, PolicySpec
+from crdagger.runtime.episode import EpisodeRecording, Rollout, RuntimeConfig, run_lockstep
+from crdagger.runtime.policies import SCRIPTED, PolicyFactory, PolicySpec
 from crdagger.sim.tasks.base import Case, Task
 
 MODES = ("expert", "none", "delta", "takeover", "offline")
@@ -52,6 +52,11 @@ class CollectConfig:
     first_episode: episodes already in the store being appended to. Case and episode-seed
         draws for an append come from ``(seed, first_episode)``, so appending with the same
         seed does not repeat the store's cases; 0 (a new store) keeps the draws of ``seed``.
+    batch: episodes run in lockstep (:func:`crdagger.runtime.episode.run_lockstep`), their
+        policy networks called once per tick for all; None: the evaluation's batch for a
+        trained policy, 1 for the scripted ones (nothing to batch). Scripted episodes are the
+        same bit for bit at any batch; a trained policy's differ at float rounding. A batch
+        is stored when its last episode ends.
     runtime: loop settings (``runtime.faults`` injects sensor faults).
     """
 
@@ -65,6 +70,7 @@ class CollectConfig:
     whole_episode: int = 0
     max_rollouts: int | None = None
     first_episode: int = 0
+    batch: int | None = None
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def __post_init__(self):
@@ -84,6 +90,12 @@ class CollectConfig:
             raise ValueError(f"first_episode must be >= 0, got {self.first_episode}")
         spec = PolicySpec(self.policy, self.residual)  # validates the policy in every mode
         self.spec = PolicySpec("expert") if self.mode == "expert" else spec
+        if self.batch is None:
+            from crdagger.evaluation.evaluate import DEFAULT_BATCH
+
+            self.batch = 1 if self.spec.base in SCRIPTED else DEFAULT_BATCH
+        if self.batch < 1:
+            raise ValueError(f"batch must be >= 1, got {self.batch}")
 
 
 @dataclass
@@ -151,20 +163,22 @@ def collect(
         factory = PolicyFactory(task, PolicySpec("expert"))
     else:
         plan = plan_cases(task, cfg)
-    for i, (case, seed) in enumerate(plan):
-        policy = factory(case, seed)
-        human = None
-        mode = cfg.mode
-        if cfg.mode in ("delta", "takeover"):
-            hmode = "whole-episode" if i < cfg.whole_episode else cfg.mode
-            human = make_human(task, hmode, seed + 2)
-            mode = "whole-episode" if hmode == "whole-episode" else cfg.mode
-        rec = run_episode(task, case, policy, seed=seed, human=human, config=cfg.runtime, mode=mode)
-        rec.meta["policy"] = cfg.spec.label
-        summary.results.append(rec.stage_results)
-        summary.corrections.append(len(rec.meta.get("corrections", [])))
-        if on_episode is not None:
-            on_episode(i, rec)
+    for b in range(0, len(plan), cfg.batch):
+        rollouts = []
+        for i, (case, seed) in enumerate(plan[b : b + cfg.batch], start=b):
+            human = None
+            mode = cfg.mode
+            if cfg.mode in ("delta", "takeover"):
+                hmode = "whole-episode" if i < cfg.whole_episode else cfg.mode
+                human = make_human(task, hmode, seed + 2)
+                mode = "whole-episode" if hmode == "whole-episode" else cfg.mode
+            rollouts.append(Rollout(case, factory(case, seed), seed, human, mode))
+        for i, rec in enumerate(run_lockstep(task, rollouts, cfg.runtime), start=b):
+            rec.meta["policy"] = cfg.spec.label
+            summary.results.append(rec.stage_results)
+            summary.corrections.append(len(rec.meta.get("corrections", [])))
+            if on_episode is not None:
+                on_episode(i, rec)
     summary.wall_s = time.perf_counter() - t0
     return summary
 
@@ -173,15 +187,20 @@ def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, i
     """Observe the policy on up to ``max_rollouts`` cases; return demo slots on the failures."""
     n = cfg.max_rollouts or 2 * cfg.episodes
     failed: list[tuple[Case, int]] = []
-    for j, (case, seed) in enumerate(plan_cases(task, cfg, n)):
-        rec = run_episode(
-            task, case, factory(case, seed), seed=seed, config=cfg.runtime, mode="none"
-        )
-        summary.rollouts_observed += 1
-        if on_rollout is not None:
-            on_rollout(j, rec)
-        if not rec.success:
-            failed.append((case, seed))
+    plan = plan_cases(task, cfg, n)
+    for b in range(0, n, cfg.batch):
+        rollouts = [
+            Rollout(c, factory(c, seed), seed, mode="none") for c, seed in plan[b : b + cfg.batch]
+        ]
+        # In order, as if one at a time: the rollouts past the last failure needed are dropped.
+        for j, rec in enumerate(run_lockstep(task, rollouts, cfg.runtime), start=b):
+            summary.rollouts_observed += 1
+            if on_rollout is not None:
+                on_rollout(j, rec)
+            if not rec.success:
+                failed.append(plan[j])
+            if len(failed) >= cfg.episodes:
+                break
         if len(failed) >= cfg.episodes:
             break
     summary.failures_found = len(failed)

@@ -1,0 +1,89 @@
+"""Evaluation rollouts per second: episodes in lockstep with batched networks vs one at a time.
+
+    python benchmarks/bench_rollouts.py [--envs 16] [--seconds 3]
+
+Runs the same ``--envs`` gear-insert rollouts of a paper-size diffusion base (untrained: the
+cost of a network does not depend on its weights), alone and under a compliant residual, first
+one after another (batch 1, what evaluation did before lockstep) and then all in one lockstep
+batch, in this one process with one torch thread. Prints rollouts/s of each and the speed-up
+as a ratio to the 4x goal of issue 18 (at 16 environments). Worker processes multiply both
+by the cores on top (``crdagger evaluate --workers``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from crdagger import geometry
+from crdagger.policies.base import BasePolicy
+from crdagger.policies.diffusion import DiffusionConfig, DiffusionPolicy
+from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig
+from crdagger.policies.residual_runner import ResidualRunner, ResidualTiming
+from crdagger.runtime.episode import Rollout, RuntimeConfig, run_lockstep
+from crdagger.runtime.stack import PolicyStack
+from crdagger.sim.tasks import get_task
+
+GOAL = 4.0
+
+
+def models(task):
+    """Paper-size base and residual, seeded; normalisers fit around the start pose so the
+    untrained plans stay near it and the controller never faults."""
+    torch.manual_seed(0)
+    base = DiffusionPolicy(DiffusionConfig(obs_dim=task.obs_dim))
+    physics = task.make_physics(task.test_case(0))
+    task.reset(physics, np.random.default_rng(0))
+    obs = np.stack([task.observe(physics, np.random.default_rng(k)) for k in range(8)])
+    obs = torch.tensor(obs, dtype=torch.float32)[:, None].repeat(1, 2, 1)
+    p9 = torch.tensor(geometry.matrix_to_pose9(physics.robot.tcp_pose()), dtype=torch.float32)
+    base.fit_normalizers(obs, p9 + 0.002 * torch.randn(64, 32, 9))
+    res = CompliantResidualPolicy(ResidualConfig(embed_dim=base.config.embed_dim))
+    with torch.no_grad():
+        res.head[-1].weight.mul_(0.01)
+        res.head[-1].bias.zero_()
+        res.action_mean.copy_(torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0] + [0.0] * 6))
+    return base.eval(), res.eval()
+
+
+def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> float:
+    cases = task.test_cases()
+    ro = []
+    for j in range(envs):
+        r = None if res is None else ResidualRunner(res, ResidualTiming(lookahead_s=0.028), j)
+        stack = PolicyStack(BasePolicy(base, seed=j), r, seed=j)
+        ro.append(Rollout(cases[j % len(cases)], stack, seed=j, mode="none"))
+    cfg = RuntimeConfig(duration_s=seconds)
+    t0 = time.perf_counter()
+    for b in range(0, envs, batch):
+        run_lockstep(task, ro[b : b + batch], cfg)
+    return envs / (time.perf_counter() - t0)
+
+
+def main() -> dict:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per rollout")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    task = get_task("gear-insert")
+    base, res = models(task)
+    out = {}
+    for label, r in (("base", None), ("base+residual", res)):
+        single = rollouts_per_s(task, base, r, args.envs, 1, args.seconds)
+        batched = rollouts_per_s(task, base, r, args.envs, args.envs, args.seconds)
+        out[label] = {"single_per_s": single, "batched_per_s": batched, "speedup": batched / single}
+        print(
+            f"{label}: {single:.2f} rollouts/s one at a time, {batched:.2f} in lockstep of "
+            f"{args.envs} ({args.seconds:g} s each): {batched / single:.2f}x = "
+            f"{batched / single / GOAL:.2f} x the {GOAL:g}x goal"
+        )
+    return out
+
+
+if __name__ == "__main__":
+    print(json.dumps(main()))
