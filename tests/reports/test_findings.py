@@ -182,6 +182,23 @@ def test_batch_size_prefers_the_newest_batch_arm_and_says_when_it_is_missing(tmp
     assert row["runs"]["study_dir"] == str(tmp_path / "b" / "batch-size")
 
 
+def test_a_study_whose_store_is_gone_is_said_on_its_rows_and_hides_no_other(tmp_path):
+    import shutil
+
+    broken = _run(
+        tmp_path / "a",
+        "update-method",
+        {"base": [[0, 1]], "compliant-residual": [[1, 1]], "finetune": [[0, 0]]},
+    )
+    shutil.rmtree(next(a.store for a in broken.arms if a.arm == "compliant-residual"))
+    rep = findings_report([broken])
+    (gear,) = [r for r in _rows(rep, "1") if r["task"] == "gear-insert"]
+    assert gear["reproduces"] == "not run" and "could not be read" in gear["note"]
+    assert str(broken.directory) in gear["note"]
+    (finetune,) = [r for r in _rows(rep, "5") if r["task"] == "gear-insert"]
+    assert finetune["difference"] == pytest.approx(-0.5)  # read from the stores still there
+
+
 def test_correction_budget_row_reads_the_paired_curve(tmp_path):
     run = _run(
         tmp_path,
@@ -324,9 +341,10 @@ def test_every_row_matches_the_studys_own_rollouts(studied, monkeypatch):
     from crdagger.cli.main import app
 
     monkeypatch.setenv("CRDAGGER_HOME", str(studied))
-    out = CliRunner().invoke(app, ["report", "findings", "--json", "--no-track"])
+    out = CliRunner().invoke(app, ["report", "findings", "--json"])  # tracked, as a user's
     assert out.exit_code == 0, out.output
     doc = json.loads(out.output)
+    assert doc["run_id"]  # logged to the workspace's MLflow store
     measured = [r for r in doc["rows"].values() if r["reproduces"] != "not run"]
     assert {r["finding"] for r in measured} == {"1", "2", "4", "5", "5-kl", "correction-budget"}
     md = Path(doc["files"]["FINDINGS.md"]).read_text()

@@ -39,6 +39,7 @@ from typing import Any
 
 import pandas as pd
 
+from crdagger.data.errors import StoreError
 from crdagger.reports.ablation import ArmEval, paired_comparison
 from crdagger.reports.ablation_curves import paired_curve
 from crdagger.reports.common import InputError, Report
@@ -470,9 +471,13 @@ def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
         if found is not None:
             s, run, (arm, ref) = found
             row |= {"study": s.study, "arm": arm, "reference": ref, "note": s.note}
-            row |= _paired(run, arm, ref)
-            row["reproduces"] = verdict(f.direction, row["diff_ci_low"], row["diff_ci_high"])
-            row["command"] = _regenerate(s.study, task, run, ref)
+            try:
+                row |= _paired(run, arm, ref)
+            except (InputError, StoreError) as e:  # one broken study must not hide the others
+                row["note"] = f"{run.directory} could not be read: {e}"
+            else:
+                row["reproduces"] = verdict(f.direction, row["diff_ci_low"], row["diff_ci_high"])
+                row["command"] = _regenerate(s.study, task, run, ref)
         rows.append(row)
     return rows
 
@@ -514,9 +519,12 @@ def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "reproduces": "not run",
             "recorded": None,
         }
-        run = next((r for r in reversed(done) if r.task == task), None)
-        if run is not None:
-            row |= _level_row(study, run)
+        for run in reversed([r for r in done if r.task == task]):  # the latest that reads
+            try:
+                row |= _level_row(study, run)
+                break
+            except (InputError, StoreError) as e:  # no level finished, a store gone: try older
+                row["note"] = f"{run.directory} could not be read: {e}"
         rows.append(row)
     return rows
 
@@ -530,13 +538,13 @@ def _level_row(study: str, run: StudyRun) -> dict[str, Any]:
     key = "budget" if study == "correction-budget" else "demos"
     # correction-budget: the largest budget; base-quality: the weakest base (the rule's end)
     pick = curve.iloc[-1] if key == "budget" else curve.sort_values("base_rate").iloc[0]
-    row = {"arm": pick["arm"], "reference": pick["reference"]} | _paired(
-        run, pick["arm"], pick["reference"]
-    )
+    row = {"arm": pick["arm"], "reference": pick["reference"], "note": ""}
+    row |= _paired(run, pick["arm"], pick["reference"])
     row["curve"] = curve.to_dict("records")
     row["level_findings"] = found
     row["command"] = _regenerate(study, run.task, run, None)
     row["runs"] = _runs(run, run.arms)
+    row["_inputs"] = [{**i, "role": f"{run.directory.name}/{i['role']}"} for i in rep.inputs]
     if key == "budget":
         row["reproduces"] = verdict("+", row["diff_ci_low"], row["diff_ci_high"])
         b = found["budget_at_80pct_of_max_gain"]
