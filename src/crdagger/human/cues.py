@@ -15,13 +15,25 @@ from crdagger.human.corrector import HumanConfig, Intent
 
 
 class GearCue:
-    """gear-insert: the gear is about to land (or already sits) off the axis.
+    """gear-insert: the gear is about to land (or already sits) off the axis, or (on the
+    meshing gear) its teeth sit on the neighbour's.
 
     Notices when the bore is within 12 mm above the axis tip and more than 0.25 mm off it
     laterally. Intent: move over the axis — lifted 1 mm clear of the tip while still off by
     more than the clearance (sliding on the rim against friction does not work), then down
     onto it with a light push. Fixed once the gear is 2 mm down the axis, centred.
     Corrections here are small (the paper's remark), so misread labels are easy to get.
+
+    On the meshing gear (a task with ``tooth_offset_m``), once the gear is on the axis and its
+    teeth are within 2 mm of the neighbour's tops (or on them) more than 0.2 mm off a gap (the
+    slide-in window: half the backlash plus the chamfer), the human turns the handle about
+    the tool z axis toward the nearest gap while pressing lightly down (3 N): the target is the
+    measured orientation turned by ``-offset / r``. Fixed once the teeth are 0.5 mm into the
+    gaps (then it lets go of the twist: twisting on with engaged flanks presses them together —
+    8 N·m is 500 N on a flank at 16 mm — and friction holds the gear up). Turning the
+    gear by up to half a pitch (5.6°) against the controller's 70 N·m/rad takes up to ~7 N·m,
+    so this human's torque cap is 8 N·m (a firm twist of a handle; also the controller's
+    torque-spring cap); the un-meshed gear keeps the default cap, which it never reaches.
     """
 
     human = HumanConfig(max_force_n=12.0)
@@ -31,6 +43,12 @@ class GearCue:
 
         self.task = task
         self._clearance = CLEARANCE
+        self._meshing = hasattr(task, "tooth_offset_m")
+        if self._meshing:
+            from crdagger.sim.tasks import gear_mesh
+
+            self._gm = gear_mesh
+            self.human = HumanConfig(max_force_n=12.0, max_torque_nm=8.0, stiffness_nm_per_rad=50.0)
 
     def reset(self, physics) -> None:
         pass
@@ -42,7 +60,9 @@ class GearCue:
         e_xy = float(np.hypot(*e))
         dz = float(T[2, 3] - tip[2])
         if dz < -0.002 and e_xy <= self._clearance + 0.0002:
-            return Intent(fixed=True, reason="gear-misaligned")
+            if not self._meshing or self.task.is_seated(physics):
+                return Intent(fixed=True, reason="gear-misaligned")
+            return self._mesh(physics, T, T_ref, dz)
         if not (-0.003 <= dz <= 0.012) or (e_xy <= 0.00025 and dz > 0.0):
             return None
         target = T.copy()
@@ -55,6 +75,24 @@ class GearCue:
             push = np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
         target[:3, :3] = T_ref[:3, :3]
         return Intent(T_target=target, push_world=push, reason="gear-misaligned")
+
+    def _mesh(self, physics, T: np.ndarray, T_ref: np.ndarray, dz: float) -> Intent | None:
+        gm = self._gm
+        offset = self.task.tooth_offset_m(physics)
+        if dz > gm.TOUCH_DZ + 0.002 or (
+            dz > gm.TOUCH_DZ and abs(offset) <= gm.BACKLASH / 2 + gm.TOOTH_CHAMFER
+        ):
+            return None  # still above the teeth, or in line with a gap: it slides on
+        target = T.copy()
+        target[:3, :3] = T[:3, :3] @ _rot_z(-offset / gm.PITCH_RADIUS)
+        target[2, 3] = min(T_ref[2, 3], T[2, 3])
+        push = np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
+        return Intent(T_target=target, push_world=push, reason="gear-unmeshed")
+
+
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class BookCue:
