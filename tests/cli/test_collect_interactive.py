@@ -117,6 +117,36 @@ def test_scripted_person_episodes_are_stored_as_person_corrections(gear, tmp_pat
         assert np.abs(hw["wrench"][k - 1]).max() == 0.0 and np.linalg.norm(hw["wrench"][k]) > 3.9
 
 
+@pytest.mark.parametrize("mode", ["takeover", "offline"])
+def test_takeover_and_offline_run_interactively(gear, mode, tmp_path):
+    """Take-over: Space clears the plan and zeroes the stiffness, so the person's push moves
+    the robot freely. Offline: the policy's failures are found without the window, then the
+    person demonstrates from each failed case on the follow policy (pose_ref = where the
+    person took the robot, the demo label)."""
+    push = np.array([0.0, 6.0, 0.0, 0.0, 0.0, 0.0])
+
+    def make_device(keys, session):
+        def script(t):
+            if abs(t - 0.1) < 1e-9:
+                keys.on_key(KEY_SPACE)
+            held = keys.take_button()
+            return (push if held else np.zeros(6)), held
+
+        return ScriptedDevice(script, rate_hz=200.0, needs_hand_damping=True)
+
+    path = tmp_path / f"{mode}.zarr"
+    res = collect_interactive(gear, _cfg(mode, episodes=1), path, make_device, viewer=False)
+    store = EpisodeStore.open(path)
+    meta = store.meta(res.ids[0])
+    assert meta.correction_mode == mode and meta.extra["correction_source"] == "person"
+    rob = store.read(res.ids[0], "robot")
+    y = rob["pose_meas"][:, 1]
+    assert y[-1] - y[int(0.1 / 0.002)] > 0.01  # centimetres, not the millimetres of delta mode
+    if mode == "offline":
+        assert meta.policy == "person" and res.summary.rollouts_observed >= 1
+        np.testing.assert_allclose(rob["pose_ref"][1:, :3], rob["pose_meas"][:-1, :3], atol=1e-3)
+
+
 def test_every_discarded_episode_leaves_no_store(gear, tmp_path):
     def make_device(keys, session):
         return ScriptedDevice(lambda t: (keys.on_key(KEY_DELETE), (np.zeros(6), False))[1])
@@ -177,7 +207,7 @@ class _ScriptedPerson:
     ``t_release``. Reads go to the real :class:`ViewerMouse`."""
 
     def __init__(self, keys, session, shot_path=None):
-        self.mouse = ViewerMouse(session.current, keys)
+        self.mouse = ViewerMouse(session.perturb_state, keys)
         self.keys, self.session = keys, session
         self.name, self.rate_hz, self.needs_hand_damping = "viewer", 200.0, True
         self.t_grab, self.t_press, self.t_release, self.t_shot = 0.3, 0.31, 1.0, 0.8

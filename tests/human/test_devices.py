@@ -2,7 +2,6 @@
 sample of a press, keyboard / SpaceMouse / viewer-mouse event streams, and the simulated human
 through the same path. No display needed."""
 
-import contextlib
 import importlib.util
 import math
 
@@ -22,6 +21,7 @@ from crdagger.human.devices import (
     DeviceHuman,
     Keyboard,
     Keys,
+    PerturbState,
     ScriptedDevice,
     SimulatedHumanDevice,
     SpaceMouse,
@@ -215,26 +215,17 @@ def test_a_missing_spacemouse_package_is_a_clear_error():
         open_spacemouse()
 
 
-class _ViewerHandle:
-    """What ViewerMouse reads of ``mujoco.viewer.Handle``: a real ``MjvPerturb`` and a lock."""
-
-    def __init__(self):
-        self.perturb = mujoco.MjvPerturb()
-
-    def lock(self):
-        return contextlib.nullcontext()
-
-
 def test_viewer_mouse_drag_on_the_handle_is_a_spring_force_only_on_the_robot(gear):
     physics = gear.make_physics(gear.test_case(0))
     mujoco.mj_forward(physics.model, physics.data)
-    v = _ViewerHandle()
+    p = mujoco.MjvPerturb()  # the viewer's own perturbation state, as its mouse handler sets it
     keys = Keys()
-    mouse = ViewerMouse(lambda: v, keys, stiffness_n_per_m=300.0, stiffness_nm_per_rad=3.0)
+    mouse = ViewerMouse(
+        lambda: PerturbState.of(p), keys, stiffness_n_per_m=300.0, stiffness_nm_per_rad=3.0
+    )
     mouse.reset(physics)
     hid = physics.model.body("handle").id
     d = physics.data
-    p = v.perturb
     assert mouse.read(0.0, physics)[0].tolist() == [0.0] * 6  # no drag
     p.select, p.active = hid, int(mujoco.mjtPertBit.mjPERT_TRANSLATE)
     p.localpos[:] = [0.01, 0.0, 0.0]

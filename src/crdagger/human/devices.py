@@ -43,6 +43,7 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -305,29 +306,58 @@ class Keyboard:
         pass
 
 
+@dataclass(frozen=True)
+class PerturbState:
+    """What the viewer's mouse drag says (a copy of ``mujoco.MjvPerturb``'s fields): ``active``
+    (``mjPERT_TRANSLATE`` / ``mjPERT_ROTATE`` bits), the dragged body ``select``, the grabbed
+    point ``localpos`` in that body's frame, and where the mouse pulls it: ``refselpos``
+    (world) and ``refquat``."""
+
+    active: int
+    select: int
+    localpos: np.ndarray
+    refselpos: np.ndarray
+    refquat: np.ndarray
+
+    @classmethod
+    def of(cls, pert) -> PerturbState:
+        return cls(
+            int(pert.active),
+            int(pert.select),
+            np.array(pert.localpos),
+            np.array(pert.refselpos),
+            np.array(pert.refquat),
+        )
+
+
 class ViewerMouse:
     """The viewer's mouse perturbation on the tool or its handle as a spring force.
 
-    ``viewer()`` gives the current ``mujoco.viewer`` handle (the window is reopened per
-    episode). While a drag is active on the ``handle`` body or its parent (the tool), the
-    push is ``stiffness_n_per_m * (refselpos - grabbed point)`` [N] and, for a rotation drag,
-    ``stiffness_nm_per_rad * rotvec(refquat * conj(body quat))`` [N·m], both in world axes
-    and applied at the handle. 300 N/m: a 5 cm drag reaches the 15 N cap, and a person's
-    hand-and-mouse loop stays well damped with the hand's damping (40 N·s/m on 0.6 kg of
-    virtual mass: damping ratio ~1.5 in take-over, where the stiffness is zero)."""
+    ``perturb()`` gives the drag's latest :class:`PerturbState` (``None``: no window). The
+    interactive human copies it from the viewer once a frame (~60 Hz, the rate mouse events
+    arrive at), under the lock it holds anyway to draw: taking the viewer's lock at 200 Hz
+    stalled the loop behind the render thread (measured: real-time factor 0.70 instead of
+    ~1). Each 200 Hz sample recomputes the spring from the body's current pose. While a drag
+    is active on the ``handle`` body or its parent (the tool), the push is
+    ``stiffness_n_per_m * (refselpos - grabbed point)`` [N] and, for a rotation drag
+    (Ctrl + left-drag), ``stiffness_nm_per_rad * rotvec(refquat * conj(body quat))`` [N·m],
+    both in world axes and applied at the handle. 300 N/m: a 5 cm drag reaches the 15 N cap;
+    with the hand's damping (40 N·s/m on the controller's 0.6 kg virtual mass) the
+    hand-and-mouse loop stays overdamped (damping ratio ~1.5) even in take-over, where the
+    stiffness is zero."""
 
     name = "viewer"
     needs_hand_damping = True
 
     def __init__(
         self,
-        viewer: Callable[[], object],
+        perturb: Callable[[], PerturbState | None],
         keys: Keys,
         rate_hz: float = 200.0,
         stiffness_n_per_m: float = 300.0,
         stiffness_nm_per_rad: float = 3.0,
     ):
-        self.viewer = viewer
+        self.perturb = perturb
         self.keys = keys
         self.rate_hz = rate_hz
         self.stiffness_n_per_m = stiffness_n_per_m
@@ -344,26 +374,17 @@ class ViewerMouse:
 
         held = self.keys.take_button()
         w = np.zeros(6)
-        v = self.viewer()
-        if v is None:
+        p = self.perturb()
+        if p is None or not p.active or p.select not in self._bodies:
             return w, held
-        d = physics.data
-        with v.lock():
-            p = v.perturb
-            active, sel = int(p.active), int(p.select)
-            if sel not in self._bodies or not active:
-                return w, held
-            refselpos, localpos = np.array(p.refselpos), np.array(p.localpos)
-            refquat = np.array(p.refquat)
-        if active & int(mujoco.mjtPertBit.mjPERT_TRANSLATE):
-            grabbed = d.xpos[sel] + d.xmat[sel].reshape(3, 3) @ localpos
-            w[:3] = self.stiffness_n_per_m * (refselpos - grabbed)
-        if active & int(mujoco.mjtPertBit.mjPERT_ROTATE):
-            q_err = np.empty(4)
-            q_conj = np.empty(4)
+        d, sel = physics.data, p.select
+        if p.active & int(mujoco.mjtPertBit.mjPERT_TRANSLATE):
+            grabbed = d.xpos[sel] + d.xmat[sel].reshape(3, 3) @ p.localpos
+            w[:3] = self.stiffness_n_per_m * (p.refselpos - grabbed)
+        if p.active & int(mujoco.mjtPertBit.mjPERT_ROTATE):
+            q_err, q_conj, rotvec = np.empty(4), np.empty(4), np.empty(3)
             mujoco.mju_negQuat(q_conj, d.xquat[sel])
-            mujoco.mju_mulQuat(q_err, refquat, q_conj)
-            rotvec = np.empty(3)
+            mujoco.mju_mulQuat(q_err, p.refquat, q_conj)
             mujoco.mju_quat2Vel(rotvec, q_err, 1.0)
             w[3:] = self.stiffness_nm_per_rad * rotvec
         return w, held
@@ -456,7 +477,7 @@ def make_device(name: str, keys: Keys, session=None, caps: HumanConfig | None = 
     if name == "viewer":
         if session is None:
             raise ValueError("the viewer mouse needs the viewer window")
-        return ViewerMouse(session.current, keys)
+        return ViewerMouse(session.perturb_state, keys)
     if name == "keyboard":
         return Keyboard(keys)
     if name == "spacemouse":

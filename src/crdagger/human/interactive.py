@@ -25,12 +25,13 @@ and ``pose_ref`` records the demonstration (the label the base policy learns dem
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 
 from crdagger.human.corrector import HumanConfig
-from crdagger.human.devices import DeviceHuman, InputDevice, Keys
+from crdagger.human.devices import DeviceHuman, InputDevice, Keys, PerturbState
 from crdagger.sim.tasks.base import Policy
 
 SYNC_EVERY_TICKS = 8
@@ -68,6 +69,32 @@ class ViewerSession:
         self.handle = None
         self._physics = None
         self._camera: tuple | None = None
+        self._texts: list | None = None
+        self._stop = False
+        self._window_threads: set[threading.Thread] = set()
+        self._perturb: PerturbState | None = None
+        self._texts_cv = threading.Condition()
+        self._text_thread = threading.Thread(target=self._push_texts, daemon=True)
+        self._text_thread.start()
+
+    def show_texts(self, texts: list) -> None:
+        """Overlay ``texts`` (``Handle.set_texts`` rows) soon, without waiting: the viewer's
+        ``set_texts`` blocks until its render thread has drawn a frame (measured: ~30-80 ms on
+        a software renderer), which would stall the 500 Hz loop, so a thread hands them over."""
+        with self._texts_cv:
+            self._texts = texts
+            self._texts_cv.notify()
+
+    def _push_texts(self) -> None:
+        while True:
+            with self._texts_cv:
+                while self._texts is None and not self._stop:
+                    self._texts_cv.wait()
+                if self._stop:
+                    return
+                texts, self._texts, handle = self._texts, None, self.handle
+            if handle is not None and handle.is_running():
+                handle.set_texts(texts)
 
     def open(self, physics) -> None:
         import mujoco
@@ -76,6 +103,7 @@ class ViewerSession:
         if self.handle is not None and self._physics is physics and self.handle.is_running():
             return
         self.close()
+        before = set(threading.enumerate())
         self.handle = mujoco.viewer.launch_passive(
             physics.model,
             physics.data,
@@ -84,6 +112,10 @@ class ViewerSession:
             show_right_ui=False,
         )
         self._physics = physics
+        self._perturb = None
+        # The viewer's window thread: joined on close, so no window outlives its session (a
+        # window torn down at interpreter exit was seen to crash the process).
+        self._window_threads = set(threading.enumerate()) - before - {self._text_thread}
         cam = self.handle.cam
         if self._camera is None:
             cam.lookat[:] = physics.robot.tcp_pose()[:3, 3] - [0.0, 0.0, 0.05]
@@ -95,17 +127,39 @@ class ViewerSession:
     def running(self) -> bool:
         return self.handle is not None and self.handle.is_running()
 
+    def remember_perturb(self, pert) -> None:
+        """Copy the viewer's ``perturb`` (under its lock) for :meth:`perturb_state`."""
+        self._perturb = PerturbState.of(pert)
+
+    def perturb_state(self):
+        """The mouse drag as of the last frame (:class:`~crdagger.human.devices.PerturbState`;
+        ``None`` without a window)."""
+        return self._perturb if self.running else None
+
     def current(self):
         """The open viewer handle (``None`` when closed): what the viewer mouse reads."""
         return self.handle if self.running else None
 
     def close(self) -> None:
+        """Close the window (the next :meth:`open` reopens one)."""
+        with self._texts_cv:
+            self._texts = None
         if self.handle is not None:
             c = self.handle.cam
             self._camera = (c.lookat.copy(), c.distance, c.azimuth, c.elevation)
             self.handle.close()
+            for th in self._window_threads:
+                th.join(timeout=5.0)
         self.handle = None
         self._physics = None
+
+    def shutdown(self) -> None:
+        """Close the window and stop the overlay thread (the end of a collection)."""
+        self.close()
+        with self._texts_cv:
+            self._stop = True
+            self._texts_cv.notify()
+        self._text_thread.join(timeout=5.0)
 
 
 class PersonPolicy(Policy):
@@ -158,7 +212,7 @@ class InteractiveHuman:
             :class:`FollowPolicy`).
         task: for stage progress on screen.
         policy: the running policy, read for the ghost plan and the residual's offset.
-        label: the header line (e.g. ``episode 2/5 · delta``).
+        label: the header line (e.g. ``episode 2/5 | delta``).
         realtime: pace to the wall clock (off only for tests that check the overlay fast).
     """
 
@@ -248,6 +302,7 @@ class InteractiveHuman:
         ghost = self._ghost_positions()
         residual = self._residual_offset()
         with v.lock():
+            self.session.remember_perturb(v.perturb)
             scn = v.user_scn
             scn.ngeom = 0
             for p in ghost[: scn.maxgeom - 2]:
@@ -268,7 +323,7 @@ class InteractiveHuman:
                     scn, mujoco.mjtGeom.mjGEOM_SPHERE, [0.012, 0, 0], p_tcp, (1.0, 0.2, 0.2, 0.3)
                 )
         left, right = self._texts(t_s, residual)
-        v.set_texts(
+        self.session.show_texts(
             [
                 (
                     mujoco.mjtFontScale.mjFONTSCALE_150,
@@ -280,7 +335,7 @@ class InteractiveHuman:
                     mujoco.mjtFontScale.mjFONTSCALE_100,
                     mujoco.mjtGridPos.mjGRID_BOTTOMLEFT,
                     "keys",
-                    "Space button · Enter end · Delete discard · Ctrl+right-drag the handle",
+                    "Space button | Enter end | Delete discard | Ctrl+right-drag the handle",
                 ),
             ]
         )
@@ -295,7 +350,7 @@ class InteractiveHuman:
         state = "CORRECTING" if self.inner.pressed else "watching"
         rows.append(("button", f"{state} ({len(self.inner.corrections)} so far)"))
         f = self.inner.sample
-        rows.append(("push", f"{np.linalg.norm(f[:3]):4.1f} N  {np.linalg.norm(f[3:]):4.2f} N·m"))
+        rows.append(("push", f"{np.linalg.norm(f[:3]):4.1f} N  {np.linalg.norm(f[3:]):4.2f} Nm"))
         if residual is not None:
             dp, fw = residual
             rows.append(

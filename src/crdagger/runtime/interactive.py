@@ -137,7 +137,7 @@ def collect_interactive(
                 )
     finally:
         if session is not None:
-            session.close()
+            session.shutdown()
         device.close()
     summary.wall_s = time.perf_counter() - t0
     return out
