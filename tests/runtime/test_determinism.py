@@ -35,21 +35,23 @@ RUNS = {
     "gear-insert/stack": ("gear-insert", "stack", 1, None),
 }
 
-# Computed on commit 8d4a77a, before the speed work of issue 18.
+# Computed on commit 8d4a77a, before the speed work of issue 18; the robot streams of the
+# episodes without a human updated when wrench_contact became wrist - handle there too
+# (only that field changed: every other stream kept its digest).
 EXPECTED: dict[str, list[dict[str, str]]] = {
     "gear-insert/expert": [
         {
             "buttons": "bcd43db257bff39a",
             "human_wrench": "53074b67fbf51600",
             "obs": "4cb6ddd9fbe2f721",
-            "robot": "0c7d9160318218f3",
+            "robot": "1efb472f18b7cbd0",
             "meta": "20bcbcd113ef395f",
         },
         {
             "buttons": "bcd43db257bff39a",
             "human_wrench": "0361beb984d86eea",
             "obs": "4f368614c2344715",
-            "robot": "7b523adbd6f29afb",
+            "robot": "9a52738534d6ca87",
             "meta": "19345fc63c7558e0",
         },
     ],
@@ -83,7 +85,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "buttons": "bcd43db257bff39a",
             "human_wrench": "f475afce435a6971",
             "obs": "c0e1e03fffad587b",
-            "robot": "e411886629f3f38b",
+            "robot": "af7b7664578767d4",
             "meta": "4dc22fb3024784cc",
         }
     ],
@@ -103,7 +105,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "8afe42c6ddd11f70",
             "obs": "d82b42a135b890c9",
             "residual": "01ee4c28c0abf6be",
-            "robot": "492db57950692ebb",
+            "robot": "715790c5aa9315f5",
             "meta": "1c1bc92042e24931",
         }
     ],

@@ -389,7 +389,9 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
         w_wrist[k] = w
         if human is not None:
             w_human[k] = robot.applied_human_wrench()  # ground truth, never a policy input
-            w_contact[k] = w - robot.handle_wrench()  # what the two sensors give
+        # What the two sensors give, as the policy stack reads it (robot.contact_wrench):
+        # with nobody on the handle the handle sensor still reads its own inertia.
+        w_contact[k] = w - robot.handle_wrench()
         T_ref_rec[k] = T_ref
         T_cmd_rec[k] = T_cmd
         robot.command(T_cmd)
@@ -428,8 +430,7 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
             "pose_cmd": geometry.matrix_to_pose7(T_cmd_rec[:n]),
             "pose_ref": geometry.matrix_to_pose7(T_ref_rec[:n]),
             "wrench_wrist": w_wrist[:n].copy(),
-            # Nobody on the handle: the contact is the whole external wrench.
-            "wrench_contact": (w_contact if human is not None else w_wrist)[:n].copy(),
+            "wrench_contact": w_contact[:n].copy(),
         },
         "human_wrench": {"t": t_arr.copy(), "wrench": w_human[:n].copy()},
         "obs": {"t": obs_t[:k_obs].copy(), "obs": obs_arr[:k_obs].copy()},
