@@ -4,12 +4,15 @@ import mujoco
 import numpy as np
 import pytest
 
+from crdagger.control import AdmittanceConfig
 from crdagger.runtime import run_episode
 from crdagger.sim.tasks import Policy
 from crdagger.sim.tasks.belt_assembly import (
     BOARD_POSITIONS,
+    FAILURE_MODES,
     GRASP_ANGLES_DEG,
     MAX_STRETCH,
+    ORIENTATION_STIFFNESS,
     SEATED_WRAP_RAD,
     BeltAssemblyTask,
 )
@@ -91,6 +94,45 @@ def test_stage_predicates_on_hand_made_states(task):
         return pts
 
     assert task.tunnelled(_state(task, case, through))
+
+
+def test_failure_modes_on_hand_made_states(task):
+    case = task.test_case(3)
+
+    def judged(points, grasped, history_points=None):
+        """The failure named for an end state, with the history latched on ``history_points``
+        (default: the end state itself)."""
+        h = task.new_history()
+        task.update_history(_state(task, case, history_points or points, grasped=True), h)
+        return task.failure_mode(_state(task, case, points, grasped=grasped), h)
+
+    assert judged(task.seated_points, grasped=False) is None
+    # Still in the fingers at the end: in both grooves but not released.
+    assert judged(task.seated_points, grasped=True) == "not seated"
+    # The big pulley's side 8 mm too high (over the top flange) all along: missed slotting.
+    over = lambda p: task.seated_points(p, lift_m=0.008)  # noqa: E731
+    assert judged(over, grasped=False) == "missed slotting"
+    # Slotted while it ran, at the end lying on the board around the small pulley: slippage.
+    assert judged(None, grasped=False, history_points=task.seated_points) == "slippage"
+    # Never threaded: the start state all along.
+    assert judged(None, grasped=True) == "not on the small pulley"
+    assert set(FAILURE_MODES) == {
+        "not on the small pulley",
+        "missed slotting",
+        "slippage",
+        "not seated",
+    }
+
+
+def test_orientation_stiffness_replaces_only_the_rotational_gains(task):
+    base = AdmittanceConfig(stiffness=[800.0, 900.0, 1000.0, 70.0, 60.0, 50.0], law="eq1")
+    cfg = task.admittance(base)
+    np.testing.assert_array_equal(
+        cfg.stiffness, [800.0, 900.0, 1000.0] + [ORIENTATION_STIFFNESS] * 3
+    )
+    assert ORIENTATION_STIFFNESS == 25.0
+    assert cfg.law == "eq1" and cfg.damping.tolist() == base.damping.tolist()
+    assert base.stiffness.tolist() == [800.0, 900.0, 1000.0, 70.0, 60.0, 50.0]  # not mutated
 
 
 def test_expert_assembles_the_belt_with_sane_physics(task):

@@ -130,6 +130,7 @@ slot (above), why a corrected belt slides off after the release, items 3-5.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -137,6 +138,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from crdagger import geometry
+from crdagger.control import AdmittanceConfig
 from crdagger.control.so3 import exp_so3
 from crdagger.sim.scene import SceneSpec, ToolSpec
 from crdagger.sim.tasks import _script
@@ -171,6 +173,9 @@ GRASP_HOLD_N = 6.0
 module docstring, "Grasp")."""
 ORIENTATION_STIFFNESS = 25.0
 """The authors' orientation stiffness for this task [N·m/rad]."""
+FAILURE_MODES = ("not on the small pulley", "missed slotting", "slippage", "not seated")
+"""What :meth:`BeltAssemblyTask.failure_mode` names a failed episode by (the paper's two failure
+modes, §5.2, and the two other ways an episode can end)."""
 SEATED_WRAP_RAD = math.radians(120.0)
 """Arc of a groove the belt must lie in to count as seated on that pulley."""
 SLOTTED_WRAP_RAD = math.radians(30.0)
@@ -631,6 +636,38 @@ class BeltAssemblyTask(Task):
 
     def final_stage_reached(self, physics: TaskPhysics) -> bool:
         return self.is_seated(physics)
+
+    def failure_mode(self, physics: TaskPhysics, history: StageHistory) -> str | None:
+        """Which failure an episode ended in (one of ``FAILURE_MODES``), judged on the end state
+        and the stages latched while it ran; None when the belt is released and seated.
+
+        - ``missed slotting`` (paper §5.2): on the small pulley but never in the big groove over
+          ``SLOTTED_WRAP_RAD`` (the belt went over the top flange or stayed below the slot);
+        - ``slippage`` (paper §5.2): slotted at some point, but at the end off a pulley again
+          (under 90° of the small groove or under ``SLOTTED_WRAP_RAD`` of the big one);
+        - ``not on the small pulley``: never threaded over the small pulley;
+        - ``not seated``: in both grooves but not released, not at rest, or wrapped too little.
+        """
+        if self.is_seated(physics):
+            return None
+        if not history.reached["on_small_pulley"]:
+            return FAILURE_MODES[0]
+        if not history.reached["slotted_on_big_pulley"]:
+            return FAILURE_MODES[1]
+        if (
+            self.wrap_rad(physics, "small") < math.radians(90.0)
+            or self.wrap_rad(physics, "big") < SLOTTED_WRAP_RAD
+        ):
+            return FAILURE_MODES[2]
+        return FAILURE_MODES[3]
+
+    def admittance(self, config: AdmittanceConfig) -> AdmittanceConfig:
+        """The runtime's admittance gains with this task's orientation stiffness
+        (``ORIENTATION_STIFFNESS``, the authors' 25 N·m/rad for the belt) on the three rotational
+        axes; everything else as given. The runtime does not call this yet (module docstring)."""
+        k = np.array(config.stiffness, dtype=float)
+        k[3:] = ORIENTATION_STIFFNESS
+        return dataclasses.replace(config, stiffness=k)
 
     # -- expert --------------------------------------------------------------------------------
     def expert(
