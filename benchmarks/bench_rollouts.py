@@ -64,11 +64,11 @@ def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> fl
     return envs / (time.perf_counter() - t0)
 
 
-def main() -> dict:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser()
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per rollout")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
     task = get_task("gear-insert")
     base, res = models(task)
