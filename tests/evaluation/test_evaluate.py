@@ -69,6 +69,10 @@ def test_eval_cli_json_and_bad_input(tmp_path, monkeypatch):
     r = CliRunner().invoke(app, ["eval", "--task", "gear-insert", "--no-track"])
     assert r.exit_code == 2 and "crdagger train --method base --task gear-insert" in r.output
     r = CliRunner().invoke(
+        app, ["eval", "--task", "gear-insert", "--policy", "degraded-expert", "--batch", "0"]
+    )
+    assert r.exit_code == 2 and "batch must be >= 1" in " ".join(r.output.split())
+    r = CliRunner().invoke(
         app,
         [
             "eval",
