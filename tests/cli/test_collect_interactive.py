@@ -9,6 +9,7 @@ import os
 import shutil
 import struct
 import subprocess
+import time
 
 import mujoco
 import numpy as np
@@ -160,9 +161,10 @@ def test_every_discarded_episode_leaves_no_store(gear, tmp_path):
 # -- under Xvfb ----------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def xvfb(monkeypatch, tmp_path):
-    """A virtual screen for this test (Debian's xvfb); DISPLAY points at it."""
+@pytest.fixture(scope="module")
+def xvfb():
+    """One virtual screen (Debian's xvfb) for this module's viewer tests; DISPLAY points at it.
+    One per module: a viewer opened on a second server in the same process was seen to abort."""
     if shutil.which("Xvfb") is None:
         pytest.skip("Xvfb is missing (apt-get install xvfb; .ci/run installs it)")
     r, w = os.pipe()
@@ -175,13 +177,14 @@ def xvfb(monkeypatch, tmp_path):
     os.close(w)
     with os.fdopen(r) as f:
         display = f.readline().strip()
-    monkeypatch.setenv("DISPLAY", f":{display}")
-    yield f":{display}"
-    import glfw
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DISPLAY", f":{display}")
+        yield f":{display}"
+        import glfw
 
-    # Let go of the X connection the viewer's GLFW opened before the server goes away (Xlib
-    # exits the process on a lost connection).
-    glfw.terminate()
+        # Let go of the X connection the viewer's GLFW opened before the server goes away
+        # (Xlib exits the process on a lost connection).
+        glfw.terminate()
     proc.terminate()
     proc.wait(timeout=10)
 
@@ -295,3 +298,42 @@ def test_viewer_drag_and_space_under_xvfb_store_a_person_correction(gear, xvfb, 
     img = person.shot
     assert img is not None and img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
     assert res.rtf
+
+
+@pytest.mark.skipif(
+    shutil.which("xdotool") is None, reason="xdotool is missing (apt-get install xdotool)"
+)
+def test_real_key_presses_reach_the_viewers_key_callback(gear, xvfb):
+    """X key events typed into the viewer window (not a call of the callback): Space, two
+    keypad nudges and Delete arrive as the button, a +x push and a discard."""
+    from crdagger.human.devices import Keys
+    from crdagger.human.interactive import ViewerSession
+
+    keys = Keys(force_step_n=3.0)
+    session = ViewerSession(keys)
+    try:
+        session.open(gear.make_physics(gear.test_case(0)))
+        wid = ""
+        for _ in range(50):  # the window appears a moment after launch_passive returns
+            r = subprocess.run(
+                ["xdotool", "search", "--name", "MuJoCo"], capture_output=True, text=True
+            )
+            wid = r.stdout.split()[0] if r.stdout.split() else ""
+            if wid:
+                break
+            time.sleep(0.1)
+        assert wid, "no viewer window found"
+        subprocess.run(
+            ["xdotool", "windowfocus", "--sync", wid, "key", "space", "KP_6", "KP_6", "Delete"],
+            check=True,
+            timeout=20,
+        )
+        for _ in range(100):  # the viewer's UI thread delivers them as it polls events
+            if keys.discard:
+                break
+            session.handle.sync()
+            time.sleep(0.05)
+        assert keys.discard and keys.take_button() is True
+        np.testing.assert_allclose(keys.nudge(), [6.0, 0, 0, 0, 0, 0])
+    finally:
+        session.shutdown()

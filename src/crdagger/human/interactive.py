@@ -36,6 +36,7 @@ from crdagger.sim.tasks.base import Policy
 
 SYNC_EVERY_TICKS = 8
 """Viewer sync and pacing period in 2 ms control ticks (16 ms: ~60 Hz)."""
+GHOST_RGBA = (0.2, 0.9, 1.0, 0.6)
 RESIDUAL_ARROW_GAIN = 10.0
 """The residual's position offset is drawn this many times longer than it is (mm -> cm)."""
 
@@ -103,6 +104,11 @@ class ViewerSession:
         if self.handle is not None and self._physics is physics and self.handle.is_running():
             return
         self.close()
+        # Visual settings only (physics never reads them): no shadow map, no multisampling.
+        # On a software renderer (Xvfb, llvmpipe) a frame with shadows takes ~50 ms of CPU
+        # that the 500 Hz loop needs (DESIGN.md §8).
+        physics.model.vis.quality.shadowsize = 0
+        physics.model.vis.quality.offsamples = 0
         before = set(threading.enumerate())
         self.handle = mujoco.viewer.launch_passive(
             physics.model,
@@ -118,8 +124,8 @@ class ViewerSession:
         self._window_threads = set(threading.enumerate()) - before - {self._text_thread}
         cam = self.handle.cam
         if self._camera is None:
-            cam.lookat[:] = physics.robot.tcp_pose()[:3, 3] - [0.0, 0.0, 0.05]
-            cam.distance, cam.azimuth, cam.elevation = 0.6, 135.0, -25.0
+            cam.lookat[:] = physics.robot.tcp_pose()[:3, 3] - [0.0, 0.0, 0.03]
+            cam.distance, cam.azimuth, cam.elevation = 0.35, 135.0, -20.0
         else:
             cam.lookat[:], cam.distance, cam.azimuth, cam.elevation = self._camera
 
@@ -305,10 +311,15 @@ class InteractiveHuman:
             self.session.remember_perturb(v.perturb)
             scn = v.user_scn
             scn.ngeom = 0
-            for p in ghost[: scn.maxgeom - 2]:
-                _add_geom(
-                    scn, mujoco.mjtGeom.mjGEOM_SPHERE, [0.004, 0, 0], p, (0.3, 0.8, 1.0, 0.35)
-                )
+            # The plan as a tube through its poses, with a bead every 4th (every 0.4 s).
+            ghost = ghost[: (scn.maxgeom - 4) // 2]
+            for j, p in enumerate(ghost):
+                if j % 4 == 0:
+                    _add_geom(scn, mujoco.mjtGeom.mjGEOM_SPHERE, [0.003, 0, 0], p, GHOST_RGBA)
+                if j + 1 < len(ghost):
+                    g = scn.geoms[scn.ngeom]
+                    _add_geom(scn, mujoco.mjtGeom.mjGEOM_CAPSULE, [0.0015, 0, 0], p, GHOST_RGBA)
+                    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.0015, p, ghost[j + 1])
             if residual is not None and scn.ngeom < scn.maxgeom:
                 tip = p_tcp + RESIDUAL_ARROW_GAIN * residual[0]
                 g = scn.geoms[scn.ngeom]
