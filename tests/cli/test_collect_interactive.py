@@ -337,3 +337,58 @@ def test_real_key_presses_reach_the_viewers_key_callback(gear, xvfb):
         np.testing.assert_allclose(keys.nudge(), [6.0, 0, 0, 0, 0, 0])
     finally:
         session.shutdown()
+
+
+@pytest.mark.slow  # its own process: imports, a viewer and an 8 s episode ended by Enter (~20-60 s)
+@pytest.mark.skipif(
+    shutil.which("xdotool") is None, reason="xdotool is missing (apt-get install xdotool)"
+)
+def test_cli_interactive_keyboard_episode_with_real_keys(xvfb, tmp_path):
+    """The command itself, as a person runs it: `crdagger collect --interactive --device
+    keyboard` in its own process; Space, three keypad +x nudges, then Enter typed into the
+    window. One episode is stored as a person's keyboard correction; the process exits 0."""
+    import json
+    import sys
+    import threading
+
+    out = tmp_path / "kb.zarr"
+    env = {**os.environ, "DISPLAY": xvfb, "CRDAGGER_HOME": str(tmp_path / "home")}
+    cmd = [sys.executable, "-m", "crdagger.cli.main"]
+    cmd += ["collect", "--interactive", "--device", "keyboard", "--policy", "degraded-expert"]
+    cmd += ["--episodes", "1", "--cases", "test", "--out", str(out), "--no-track", "--json"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def person():
+        for _ in range(300):
+            r = subprocess.run(
+                ["xdotool", "search", "--name", "MuJoCo"], capture_output=True, text=True, env=env
+            )
+            if r.stdout.split():
+                break
+            time.sleep(0.1)
+        else:
+            return
+        wid = r.stdout.split()[0]
+        time.sleep(1.0)
+        typed = ["key", "space", "KP_6", "KP_6", "KP_6"]
+        subprocess.run(["xdotool", "windowfocus", "--sync", wid, *typed], env=env, timeout=20)
+        time.sleep(1.0)
+        subprocess.run(
+            ["xdotool", "windowfocus", "--sync", wid, "key", "Return"], env=env, timeout=20
+        )
+
+    typist = threading.Thread(target=person, daemon=True)
+    typist.start()
+    stdout, stderr = proc.communicate(timeout=120)
+    typist.join(timeout=10)
+    assert proc.returncode == 0, stderr
+    payload = json.loads(stdout)
+    assert payload["episodes"] == 1 and payload["device"] == "keyboard"
+    assert payload["correction_source"] == "person" and payload["discarded"] == 0
+    assert payload["corrections_per_episode"] == [1]
+    store = EpisodeStore.open(out)
+    meta = store.meta(0)
+    assert meta.extra["correction_source"] == "person" and meta.extra["input_device"] == "keyboard"
+    assert meta.stage_results and store.duration_s(0) < 7.0  # Enter ended it before the 8 s timeout
+    hw = store.read(0, "human_wrench")["wrench"]
+    assert np.linalg.norm(hw[:, :3], axis=1).max() > 5.0  # the 9 N of nudges, less the damping
