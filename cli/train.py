@@ -100,6 +100,18 @@ def train(
             help="base / retrain: add the contact-wrench window (32 samples, 8 ms apart) to every observation frame.",
         ),
     ] = False,
+    init_residual: Annotated[
+        Path | None,
+        typer.Option(
+            help="Residuals: start from this residual checkpoint (same base, task and model), a finetune keeping its normalisers."
+        ),
+    ] = None,
+    obs: Annotated[
+        str,
+        typer.Option(
+            help="base / retrain: lowdim | image (also the wrist-camera frames, through a CNN trained with the policy; the store needs `crdagger collect --obs image`).",
+        ),
+    ] = "lowdim",
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log an MLflow run.")] = False,
     json: Annotated[
         bool, typer.Option("--json", help="Print machine-readable output only.")
@@ -139,6 +151,12 @@ def train(
                 fail(
                     f"--no-base-action is a residual option; --method {method} has no base action input"
                 )
+            if obs not in ("lowdim", "image"):
+                fail(f"--obs must be lowdim or image, got {obs!r}")
+            if obs == "image" and method not in ("base", "retrain"):
+                fail(
+                    f"--obs image builds a new base network: use it with --method base or retrain, not {method} (a residual or finetune over an image base sees the images through it)"
+                )
             if obs_force and method not in ("base", "retrain"):
                 fail(
                     f"--obs-force builds a new base network: use it with --method base or retrain, not {method}"
@@ -167,7 +185,10 @@ def train(
                 kl_weight=kl_weight,
                 model=model,
                 options=options if residual else None,
+                init_residual=init_residual and init_residual.resolve(),
             )
+            if obs == "image":
+                request = _with_image_shape(request)
         result = _tracked_train(request, resume is not None, json, no_track)
     except MissingStepError as e:
         fail(str(e))
@@ -191,6 +212,16 @@ def train(
         f"{result.n_parameters:,} parameters ({result.n_trainable:,} trained)"
     )
     console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
+
+
+def _with_image_shape(request):
+    """The request with ``model["image_shape"]`` set to its stores' frame size (ValueError
+    naming a store without an image stream and `crdagger collect --obs image`)."""
+    from crdagger.data.store import EpisodeStore
+    from crdagger.training.datasets import image_shape_of
+
+    shape = image_shape_of([EpisodeStore.open(p) for p in request.data])
+    return replace(request, model={**request.model, "image_shape": list(shape)})
 
 
 def residual_options(
@@ -232,7 +263,7 @@ def _tracked_train(request, resume: bool, quiet: bool, no_track: bool):
         params=request.to_json(),
     ) as mlrun:
         read_stores(mlrun, request.data, context="training")
-        log_policy(mlrun, request.base)
+        log_policy(mlrun, request.base, request.init_residual)
         callbacks = [FitMetrics(mlrun)] + (
             [] if quiet else [_Progress(request.method, request.task)]
         )

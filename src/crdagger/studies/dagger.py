@@ -3,8 +3,11 @@
 Round r collects ``batch`` on-policy delta-correction episodes with the *current* policy (the
 base, plus the residual of round r-1 from the second round on) and trains a new residual. By
 default each round's residual is trained from scratch on every round's corrections so far
-(stable; the paper warns that finetuning on the newest batch only forgets), and every round's
-store and model are kept.
+(stable; the paper warns that finetuning on the newest batch only forgets). With
+``cumulative=False`` each round trains on its own batch only: from scratch, or with
+``finetune=True`` from round r-1's residual (weights and normalisers, see
+:mod:`crdagger.training.residual`) — the paper's small-batch DAgger, where catastrophic
+forgetting can happen. Every round's store and model are kept either way.
 """
 
 from __future__ import annotations
@@ -45,6 +48,10 @@ class DaggerConfig:
     """Whole-episode corrections per round (the paper: 15 of 50)."""
     method: str = "compliant-residual"
     cumulative: bool = True
+    """Train each round on every round's corrections so far (False: on its own batch only)."""
+    finetune: bool = False
+    """With ``cumulative=False``: round r > 0 starts from round r-1's residual instead of from
+    scratch (round 0 always from scratch). The fit config is each round's, as given."""
     options: ResidualOptions | dict | None = None
     """Residual options (``None``: the defaults; a dict of their flat keys is validated)."""
     fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30))
@@ -57,6 +64,11 @@ class DaggerConfig:
             raise ValueError("rounds, batch_size and warmup must be >= 1")
         if self.method not in ("compliant-residual", "residual"):
             raise ValueError(f"DAgger trains a residual method, got {self.method!r}")
+        if self.finetune and self.cumulative:
+            raise ValueError(
+                "finetune trains each round on the newest batch only, from the last round's "
+                "residual: set cumulative=False with it (cumulative rounds retrain from scratch)"
+            )
 
     def round_size(self, r: int) -> int:
         return self.warmup if (r == 0 and self.warmup is not None) else self.batch_size
@@ -146,16 +158,20 @@ def run_dagger(
             base=base,
             fit=cfg.fit,
             options=cfg.options,
+            init_residual=residual if cfg.finetune else None,
         )
 
         def fit(run, req=req):
             read_stores(run, req.data, context="training")
-            log_policy(run, req.base)
+            log_policy(run, req.base, req.init_residual)
             res = train(req, [FitMetrics(run)])
             log_train(run, res)
             return res
 
-        step("train", r, {"round": r, "data": [str(p) for p in data]}, fit)
+        params = {"round": r, "data": [str(p) for p in data]}
+        if req.init_residual is not None:
+            params["init_residual"] = str(req.init_residual)
+        step("train", r, params, fit)
         residual = out
         k = summary.rates()[task.stages[-1]][0]
         results.append(RoundResult(r, store, out, k / n, sum(summary.corrections)))

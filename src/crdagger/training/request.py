@@ -18,9 +18,11 @@ from crdagger.data.samplers import SamplerConfig
 from crdagger.policies.residual import HEADS, ResidualConfig
 from crdagger.training.fit import FitConfig, FitResult
 
-__all__ = ["STRATEGIES", "ResidualOptions", "TrainRequest", "TrainResult"]
+__all__ = ["RESIDUAL_METHODS", "STRATEGIES", "ResidualOptions", "TrainRequest", "TrainResult"]
 
 STRATEGIES = ("zero-label", "whole-episode")
+RESIDUAL_METHODS = ("compliant-residual", "residual")
+"""The methods that train a residual over a frozen base (:mod:`crdagger.training.residual`)."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,11 @@ class TrainRequest:
             each in episode order, after faulted ones are dropped; the base methods count only
             the episodes of their correction modes); ``None``: all. Deterministic, so the
             subsets of k < k' are nested (the correction-budget and base-quality studies).
+        init_residual: the residual methods only: a residual checkpoint to start from (a
+            finetune; ``None``: from scratch). It must be over the same base and task, with the
+            same model config (head, inputs, geometry) and look-ahead as this run builds;
+            :func:`crdagger.training.residual.train_residual` checks that and keeps its
+            normalisers (see there). Requests saved before this field load with ``None``.
     """
 
     method: str
@@ -153,6 +160,7 @@ class TrainRequest:
     correction_label: str = "pose_meas"
     options: ResidualOptions | None = None
     max_episodes: int | None = None
+    init_residual: Path | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", tuple(Path(p) for p in self.data))
@@ -170,6 +178,13 @@ class TrainRequest:
             raise ValueError("correction_label must be pose_meas or pose_cmd")
         if self.max_episodes is not None and self.max_episodes < 1:
             raise ValueError(f"max_episodes must be >= 1, got {self.max_episodes}")
+        if self.init_residual is not None:
+            if self.method not in RESIDUAL_METHODS:
+                raise ValueError(
+                    f"init_residual starts a residual method from a residual checkpoint; "
+                    f"--method {self.method} trains no residual"
+                )
+            object.__setattr__(self, "init_residual", Path(self.init_residual))
 
     @property
     def residual_options(self) -> ResidualOptions:
@@ -188,6 +203,7 @@ class TrainRequest:
             "correction_label": self.correction_label,
             "options": None if self.options is None else self.options.to_dict(),
             "max_episodes": self.max_episodes,
+            "init_residual": None if self.init_residual is None else str(self.init_residual),
         }
 
     @classmethod

@@ -3,6 +3,26 @@ method) and ``residual`` (the paper's "Residual Policy" ablation: no force in or
 
 Both train only on correction data, on top of a frozen base policy, with the shared fit loop
 (:func:`crdagger.training.fit.fit`) and the onset samplers (:mod:`crdagger.data.samplers`).
+
+A run either starts from fresh weights or, with ``init_residual`` (``TrainRequest`` /
+``crdagger train --init-residual DIR``; the DAgger rounds' ``finetune``), from an earlier
+residual's: a finetune, the paper's small-batch DAgger (§5.5), where each update trains the
+last residual further on the newest batch. What a finetune keeps and what it does not:
+
+- the initial checkpoint must be a residual of the same method over the same base and task,
+  with the same model config (head, inputs, geometry) and look-ahead as this run would build
+  (``"auto"`` look-ahead takes the initial residual's); anything else is refused by name;
+- its weights *and its normalisers*: the weights were learned on inputs and labels scaled by
+  those statistics, so refitting them on the new batch would change the function before the
+  first step (a finetune that silently starts from another model), and on a small batch the
+  refit statistics are noisier too. The normalisers are therefore those of the first round's
+  data for a whole chain of finetunes (labels far outside them still train: they are only a
+  scale);
+- not its optimiser state or schedule: the fit config is used as given, a fresh AdamW with its
+  own warm-up and cosine decay over this run's steps (the weights checkpoint holds no optimiser
+  state, and "the same training epochs" per update is what the paper compares);
+- the checkpoint records ``init_residual`` (its path, method, data, and its own
+  ``init_residual``): every batch a finetuned residual has seen is in its lineage.
 """
 
 from __future__ import annotations
@@ -13,19 +33,37 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crdagger.policies.checkpoint import save_policy
+from crdagger.policies.checkpoint import (
+    CheckpointError,
+    CheckpointInfo,
+    read_checkpoint,
+    save_policy,
+)
 from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig, ResidualGeometry
 from crdagger.policies.residual_runner import ResidualTiming
 from crdagger.training.datasets import split_episodes
 from crdagger.training.fit import FitConfig, FitResult, TensorBatches, fit
-from crdagger.training.request import ResidualOptions, TrainRequest, TrainResult
+from crdagger.training.request import (
+    RESIDUAL_METHODS,
+    ResidualOptions,
+    TrainRequest,
+    TrainResult,
+)
 from crdagger.training.residual_data import (
     ResidualDataConfig,
     ResidualDataError,
     build_residual_data,
 )
 
-RESIDUAL_METHODS = ("compliant-residual", "residual")
+__all__ = [
+    "DEFAULT_STRATEGY",
+    "RESIDUAL_METHODS",
+    "ResidualTrainConfig",
+    "ensure_labels",
+    "read_initial_residual",
+    "run_residual_method",
+    "train_residual",
+]
 
 
 @dataclass
@@ -37,6 +75,8 @@ class ResidualTrainConfig:
     """The sample geometry (stored in the checkpoint; the runtime reads it from there)."""
     max_episodes: int | None = None
     """Train on the first k episodes of the stores (:attr:`TrainRequest.max_episodes`)."""
+    init_residual: Path | None = None
+    """Start from this residual checkpoint's weights and normalisers (module docstring)."""
 
     def __post_init__(self):
         if self.method not in RESIDUAL_METHODS:
@@ -56,10 +96,15 @@ def train_residual(
     resume: bool = False,
 ) -> FitResult:
     """Fit a residual on decomposed correction stores over the frozen base at ``base_dir``;
-    ``resume=True`` continues the run in ``out_dir`` from its last saved step."""
+    ``resume=True`` continues the run in ``out_dir`` from its last saved step;
+    ``config.init_residual`` starts from that residual (module docstring)."""
     from crdagger.policies.base import BasePolicy
+    from crdagger.policies.checkpoint import load_policy
 
     base = BasePolicy.load(base_dir, expect_task=task)
+    init = None
+    if config.init_residual is not None:  # checked before the (slower) data is built
+        init = read_initial_residual(config.init_residual, base_dir, task, config.method)
     use_force = config.method == "compliant-residual"
     lookahead = None
     for s in stores:
@@ -71,6 +116,8 @@ def train_residual(
                     f"stores were decomposed with different look-aheads ({lookahead} vs {la} ms)"
                 )
             lookahead = float(la)
+    if init is not None:
+        _check_lookahead(init, lookahead or 0.0)
     opts = config.options
     data_cfg = ResidualDataConfig(
         use_force=use_force,
@@ -86,16 +133,22 @@ def train_residual(
     va = np.flatnonzero(np.isin(data.episode, val_eps))
     train, val = data.subset(tr), data.subset(va)
     torch.manual_seed(config.fit.seed)
-    model = CompliantResidualPolicy(
-        ResidualConfig(
-            embed_dim=int(data.embedding.shape[1]),
-            use_force=use_force,
-            base_action=opts.base_action,
-            head=opts.head,
-            geometry=data_cfg.geometry,
-        )
+    model_cfg = ResidualConfig(
+        embed_dim=int(data.embedding.shape[1]),
+        use_force=use_force,
+        base_action=opts.base_action,
+        head=opts.head,
+        geometry=data_cfg.geometry,
     )
-    model.fit_normalizer(train.poses, train.actions, train.wrench)
+    model = CompliantResidualPolicy(model_cfg)
+    if init is None:
+        model.fit_normalizer(train.poses, train.actions, train.wrench)
+    else:
+        _check_same_model(init, model_cfg)
+        # Weights and normaliser buffers both (they are in the state dict): a finetune starts
+        # from exactly the function the initial residual computes.
+        start = load_policy(init.path, expect_task=task, expect_kind="residual")
+        model.load_state_dict(start.state_dict())
     timing = ResidualTiming(lookahead_s=(lookahead or 0.0) / 1000.0)
 
     def save(m, directory: Path, summary: dict) -> None:
@@ -118,6 +171,7 @@ def train_residual(
             extra={
                 "residual_timing": timing.to_json(),
                 "base_checkpoint": str(Path(base_dir).resolve()),
+                "init_residual": None if init is None else _lineage(init),
                 "sampler": {
                     "kind": opts.sampler.kind,
                     "weight": opts.sampler.weight,
@@ -145,6 +199,78 @@ def train_residual(
         callbacks=callbacks,
         resume=resume,
     )
+
+
+def read_initial_residual(path: Path, base_dir: Path, task: str, method: str) -> CheckpointInfo:
+    """The checkpoint a finetune starts from, after checking (no weights read) that it is a
+    residual of ``method`` for ``task`` over the base at ``base_dir``; CheckpointError naming
+    the mismatch otherwise. The model config is checked once the new one is known
+    (:func:`train_residual`)."""
+    try:
+        info = read_checkpoint(path)
+    except CheckpointError as e:
+        raise CheckpointError(f"initial residual: {e}") from None
+    if info.kind != "residual" or not isinstance(info.raw.get("residual_timing"), dict):
+        raise CheckpointError(
+            f"initial residual {info.path} holds a {info.kind!r} model ({info.method}), not a "
+            "residual: start from a checkpoint of `crdagger train --method compliant-residual` "
+            "or `--method residual`"
+        )
+    if info.task != task:
+        raise CheckpointError(
+            f"initial residual {info.path} was trained for task {info.task!r}, not {task!r}"
+        )
+    if info.method != method:
+        raise CheckpointError(
+            f"initial residual {info.path} was trained with --method {info.method}, not {method}"
+        )
+    trained_on = info.raw.get("base_checkpoint")
+    if trained_on is None or Path(trained_on).resolve() != Path(base_dir).resolve():
+        raise CheckpointError(
+            f"initial residual {info.path} was trained over base {trained_on}, not "
+            f"{Path(base_dir).resolve()}: a residual only fits the base it was trained on"
+        )
+    return info
+
+
+def _lookahead_ms(info: CheckpointInfo) -> float:
+    return 1000.0 * float(info.raw["residual_timing"]["lookahead_s"])
+
+
+def _check_lookahead(info: CheckpointInfo, lookahead_ms: float) -> float:
+    """``lookahead_ms`` if it is the initial residual's, else CheckpointError."""
+    init_ms = _lookahead_ms(info)
+    if abs(init_ms - float(lookahead_ms)) > 1e-6:
+        raise CheckpointError(
+            f"initial residual {info.path} was trained on labels with a look-ahead of "
+            f"{init_ms:g} ms, not {float(lookahead_ms):g} ms: a finetune keeps its labels' "
+            f"look-ahead (leave it 'auto' or give {init_ms:g})"
+        )
+    return float(lookahead_ms)
+
+
+def _check_same_model(info: CheckpointInfo, cfg: ResidualConfig) -> None:
+    """The initial residual's network must be the one this run builds (else its weights would
+    not load, or would load into inputs that mean something else)."""
+    have = ResidualConfig.from_json(info.model_config).to_json()
+    want = cfg.to_json()
+    diff = [f"{k} {have.get(k)!r} (this run: {v!r})" for k, v in want.items() if have.get(k) != v]
+    if diff:
+        raise CheckpointError(
+            f"initial residual {info.path} has another model config than this run builds: "
+            + "; ".join(diff)
+        )
+
+
+def _lineage(info: CheckpointInfo) -> dict:
+    """What a finetuned checkpoint records of the one it started from (and, through its own
+    ``init_residual``, of every earlier one)."""
+    return {
+        "path": str(info.path.resolve()),
+        "method": info.method,
+        "data": [{k: v for k, v in d.items() if k != "episodes"} for d in info.data],
+        "init_residual": info.raw.get("init_residual"),
+    }
 
 
 # Decomposition strategy per task, as the paper's Appendix: zero-label where the base policy is
@@ -204,6 +330,15 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
     o = request.residual_options
     strategy = o.strategy or DEFAULT_STRATEGY.get(request.task, "whole-episode")
     lookahead = o.lookahead_ms
+    if request.init_residual is not None:
+        # A finetune keeps the labels' meaning: the initial residual's look-ahead ('auto'), and
+        # another one is refused before any store is relabelled with it.
+        init = read_initial_residual(
+            request.init_residual, request.base, request.task, request.method
+        )
+        lookahead = _check_lookahead(
+            init, _lookahead_ms(init) if lookahead == "auto" else lookahead
+        )
     if lookahead == "auto":
         # One look-ahead for all stores (labels from different Δt cannot be mixed): the one the
         # first labelled store already uses, else the latency estimated on the first store.
@@ -214,7 +349,11 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
             lookahead = 1000.0 * estimate_store_lookahead_s(request.data[0])["lookahead_s"]
     stores = [ensure_labels(p, strategy, lookahead) for p in request.data]
     cfg = ResidualTrainConfig(
-        method=request.method, options=o, fit=request.fit, max_episodes=request.max_episodes
+        method=request.method,
+        options=o,
+        fit=request.fit,
+        max_episodes=request.max_episodes,
+        init_residual=request.init_residual,
     )
     fit_result = train_residual(
         stores, request.base, request.out_dir, cfg, request.task, callbacks=callbacks, resume=resume

@@ -265,6 +265,7 @@ def _dagger(job, p, cfg, ctx, run, tracker) -> list:
         whole_episode=p["whole_episode"],
         method="compliant-residual",
         cumulative=p["cumulative"],
+        finetune=p.get("finetune", False),
         options=p["options"],
         fit=_fit(cfg, "compliant-residual", job.seed),
         seed=p["collect_seed"],

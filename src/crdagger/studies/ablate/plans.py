@@ -443,24 +443,25 @@ def plan_tracking(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> l
 def plan_batch_size(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
     """One batch of ``episodes`` vs a 40% warm-up then ``rounds`` updates of 20% each, twice:
     ``small-batches`` trains each update as ``cumulative`` says (default: on every batch so
-    far), ``small-batches-newest`` on the newest batch only, whatever ``cumulative`` says —
-    the paper's small-batch arm, where catastrophic forgetting can happen (from scratch on
-    that batch: run_dagger has no warm start). Both collect with the same seeds, so their
-    first (warm-up) round is the same collection."""
+    far), ``small-batches-newest`` finetunes the last round's residual on the newest batch
+    only, whatever ``cumulative`` says — the paper's small-batch arm, where catastrophic
+    forgetting can happen (``DaggerConfig.finetune``). Both collect with the same seeds, so
+    their first (warm-up) round is the same collection."""
     n = _episodes(cfg)
     small, first = max(1, round(0.2 * n)), max(1, round(0.4 * n))
     rounds = {"rounds": 1 + cfg.rounds, "batch_size": small, "warmup": first}
+    finetune = {"cumulative": False, "finetune": True}
     arms = {
-        "one-batch": ({"rounds": 1, "batch_size": n, "warmup": None}, cfg.cumulative),
-        "small-batches": (rounds, cfg.cumulative),
-        "small-batches-newest": (rounds, False),
+        "one-batch": ({"rounds": 1, "batch_size": n, "warmup": None}, {}),
+        "small-batches": (rounds, {}),
+        "small-batches-newest": (rounds, finetune),
     }
     jobs: list[Job] = []
     for s in seeds:
         jobs.append(_base_arm(s, ctx))
-        for v, (a, cumulative) in arms.items():
+        for v, (a, how) in arms.items():
             params = {"arm": v, "matched": "base", "base": ctx.base}
-            dagger = _dagger_params(cfg, ctx.task, s, **a) | {"cumulative": cumulative}
+            dagger = _dagger_params(cfg, ctx.task, s, **a) | how
             jobs.append(Job(f"{v}-s{s}", "dagger-eval", v, s, params | dagger))
     return jobs
 
