@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from crdagger import geometry
 from crdagger.cli.main import app
+from crdagger.data.export import correction_source
 from crdagger.data.store import EpisodeStore
 from crdagger.human.devices import KEY_DELETE, KEY_SPACE, ScriptedDevice, ViewerMouse
 from crdagger.runtime.collect import CollectConfig, plan_cases
@@ -116,6 +117,13 @@ def test_scripted_person_episodes_are_stored_as_person_corrections(gear, tmp_pat
         hw = store.read(i, "human_wrench")
         k = int(round(0.2 / 0.002))
         assert np.abs(hw["wrench"][k - 1]).max() == 0.0 and np.linalg.norm(hw["wrench"][k]) > 3.9
+        assert correction_source(meta) == "person"  # what the LeRobot export writes per frame
+    # Downstream commands read it unchanged: decompose labels the correction at its onset.
+    r = runner.invoke(app, ["decompose", str(path), "--lookahead-ms", "28"])
+    assert r.exit_code == 0, r.output
+    store = EpisodeStore.open(path)
+    for i in store.episode_ids:
+        assert store.label_attrs(i)["onset_t"] == [pytest.approx(0.2, abs=1e-9)]
 
 
 @pytest.mark.parametrize("mode", ["takeover", "offline"])
