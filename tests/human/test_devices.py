@@ -263,3 +263,27 @@ def test_follow_policy_lets_the_persons_push_move_the_robot(gear):
     assert speed < 5.0 / caps.damping_n_s_per_m + 0.05  # the hand's damping bounds it
     assert np.abs(ref[1:] - p[:-1]).max() < 1e-3  # the label follows the demonstration
     assert math.isfinite(speed)
+
+
+@pytest.mark.parametrize(
+    "error, message",
+    [
+        (RuntimeError("No connected or supported devices found."), "no SpaceMouse found"),
+        (
+            RuntimeError("HID API is probably not installed."),
+            "hidapi library is missing or cannot be loaded",
+        ),
+    ],
+)
+def test_a_missing_spacemouse_or_hidapi_is_a_clear_error(monkeypatch, error, message):
+    """pyspacemouse's own errors for the two cases (its ``open`` raises them), through a
+    stand-in module: the real one needs the hardware to get past them."""
+    import sys
+    import types
+
+    def open_():
+        raise error
+
+    monkeypatch.setitem(sys.modules, "pyspacemouse", types.SimpleNamespace(open=open_))
+    with pytest.raises(RuntimeError, match=message):
+        SpaceMouse(Keys())
