@@ -116,7 +116,7 @@ def collect(
         str,
         typer.Option(
             "--device",
-            help="With --interactive: viewer (Ctrl+right-drag the handle), keyboard (keypad nudges) or spacemouse (pip install -e '.[spacemouse]').",
+            help="With --interactive: viewer (Ctrl+right-drag the handle), keyboard (keypad nudges) or spacemouse (the package's spacemouse extra: pyspacemouse).",
         ),
     ] = "viewer",
     json: Annotated[
