@@ -5,14 +5,21 @@ from crdagger.sim.tasks import TASKS, get_task, task_names
 
 
 def test_registry_names_and_unknown_task_lists_choices():
-    assert task_names() == ["gear-insert", "book-flip", "belt-assembly"]
-    with pytest.raises(KeyError, match="valid tasks: gear-insert, book-flip, belt-assembly"):
+    assert task_names() == ["gear-insert", "book-flip", "belt-assembly", "cable-routing"]
+    with pytest.raises(
+        KeyError, match="valid tasks: gear-insert, book-flip, belt-assembly, cable-routing"
+    ):
         get_task("peg")
 
 
 # Each task's number of fixed test cases and stages (the paper's: 20 rollouts and 3 stages for
 # gear and book, 32 rollouts and 4 stages for the belt).
-SIZES = {"gear-insert": (20, 3), "book-flip": (20, 3), "belt-assembly": (32, 4)}
+SIZES = {
+    "gear-insert": (20, 3),
+    "book-flip": (20, 3),
+    "belt-assembly": (32, 4),
+    "cable-routing": (20, 3),
+}
 
 
 def test_every_registered_task_has_its_sizes_here():

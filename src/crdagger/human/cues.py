@@ -217,7 +217,61 @@ class BeltCue:
         return Intent(T_target=target, push_world=push, reason="belt-off-slot")
 
 
-CUES = {"gear-insert": GearCue, "book-flip": BookCue, "belt-assembly": BeltCue}
+class CableCue:
+    """cable-routing: the cable is at the wrong height for the next clip's slot (the paper's
+    "too high and miss a clip, or too low and get stuck by a clip").
+
+    The next clip is the first one the cable is not in yet (the earlier ones hold it). Notices
+    while the fingers are in that clip's sweep zone (past the clip by 1.5-10 cm along the
+    route) and the span crosses the clip's line still on its mouth's side (not yet swept past
+    the back wall) more than 2.5 mm above or below the slot's centre: half the slot's 5.5 mm
+    gap, where a cable starts to ride over the upper lip or meet the lower jaw. Intent: raise
+    or lower the hand by that error (the height a person reads off the cable at the clip), in
+    the plane where the policy takes it. Fixed once the cable is in that clip's slot.
+    """
+
+    human = HumanConfig(max_force_n=10.0)
+
+    def __init__(self, task):
+        from crdagger.sim.tasks import cable_routing as cr
+
+        self.task = task
+        self._cr = cr
+
+    def reset(self, physics) -> None:
+        self._correcting = False
+
+    def __call__(self, t_s: float, physics, T_ref: np.ndarray) -> Intent | None:
+        cr, task = self._cr, self.task
+        p = task.cable_points(physics)
+        k = next((j for j in range(3) if not task.in_clip(physics, j, p)), None)
+        if k is None:
+            self._correcting = False
+            return None
+        if self._correcting and k != self._clip:
+            self._correcting = False
+            return Intent(fixed=True, reason="cable-off-slot")
+        T = physics.robot.tcp_pose()
+        ahead = float(T[0, 3] - task.slot_centre(physics, k)[0])
+        q = task.span_at_clip(physics, k, p)
+        if not (0.015 <= ahead <= 0.10) or q is None or q[0] < -cr.SLOT_DEPTH / 2:
+            self._correcting = False
+            return None
+        if not self._correcting and abs(q[1]) <= 0.0025:
+            return None
+        self._correcting, self._clip = True, k
+        target = T.copy()
+        target[2, 3] = T[2, 3] - q[1]
+        target[:3, :3] = T_ref[:3, :3]
+        return Intent(T_target=target, reason="cable-off-slot")
+
+
+CUES = {
+    "gear-insert": GearCue,
+    "book-flip": BookCue,
+    "belt-assembly": BeltCue,
+    "cable-routing": CableCue,
+}
 
 
 def cue_for(task):

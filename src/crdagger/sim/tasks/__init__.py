@@ -30,9 +30,10 @@ __all__ = [
 def _registry() -> dict[str, type[Task]]:
     from crdagger.sim.tasks.belt_assembly import BeltAssemblyTask
     from crdagger.sim.tasks.book_flip import BookFlipTask
+    from crdagger.sim.tasks.cable_routing import CableRoutingTask
     from crdagger.sim.tasks.gear_insert import GearInsertTask
 
-    return {t.name: t for t in (GearInsertTask, BookFlipTask, BeltAssemblyTask)}
+    return {t.name: t for t in (GearInsertTask, BookFlipTask, BeltAssemblyTask, CableRoutingTask)}
 
 
 TASKS: dict[str, type[Task]] = _registry()
