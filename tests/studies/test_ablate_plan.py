@@ -181,6 +181,7 @@ def test_batch_size_has_the_papers_newest_batch_only_arm_whatever_cumulative_say
         }
         newest, small = jobs["small-batches-newest-s0"], jobs["small-batches-s0"]
         assert newest.kind == "dagger-eval" and newest.params["cumulative"] is False
+        assert newest.params["finetune"] is True and "finetune" not in small.params
         assert small.params["cumulative"] is cumulative
         same = ("rounds", "batch_size", "warmup", "collect_seed", "whole_episode", "matched")
         assert {k: newest.params[k] for k in same} == {k: small.params[k] for k in same}

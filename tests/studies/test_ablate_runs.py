@@ -243,6 +243,12 @@ def test_batch_size_one_batch_vs_small_batches(home):
         models = state[f"{arm}-s0"]["models"]
         assert len(models) == 2, arm
         assert len(read_checkpoint(models[-1]).data) == stores, arm
+    # the newest-batch arm finetunes the last update from the one before; the cumulative one
+    # retrains from scratch
+    newest = state["small-batches-newest-s0"]["models"]
+    start = read_checkpoint(newest[-1]).raw["init_residual"]
+    assert Path(start["path"]) == Path(newest[0]).resolve()
+    assert read_checkpoint(state["small-batches-s0"]["models"][-1]).raw["init_residual"] is None
 
 
 def test_ray_executor_runs_jobs_and_returns_errors(home):

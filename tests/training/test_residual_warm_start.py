@@ -14,6 +14,8 @@ import torch
 from textutil import plain
 from typer.testing import CliRunner
 
+from crdagger.data.store import EpisodeStore
+from crdagger.data.synthetic import synthetic_episode
 from crdagger.policies.checkpoint import CheckpointError, read_checkpoint
 from crdagger.training.fit import FitConfig
 from crdagger.training.methods import TrainRequest, load_request, resolve_request, train
@@ -27,8 +29,28 @@ def home(tmp_path, monkeypatch):
     return tmp_path
 
 
-def _base(home: Path, make_store, name: str, seed: int = 0) -> Path:
-    demos = make_store(home / f"demos-{name}.zarr", n=3)
+def _store(path: Path, mode: str = "expert", **kw) -> Path:
+    """3 synthetic episodes (as tests/training/conftest.py's make_store)."""
+    store = EpisodeStore.create(path, task="synthetic")
+    if mode == "expert":
+        kw["correction_s"] = None
+    with store.writer() as w:
+        for k in range(3):
+            w.append(
+                synthetic_episode(
+                    seed=k,
+                    task="synthetic",
+                    correction_mode=mode,
+                    obs_width=5,
+                    duration_s=2.0,
+                    **kw,
+                )
+            )
+    return path
+
+
+def _base(home: Path, name: str, seed: int = 0) -> Path:
+    demos = _store(home / f"demos-{name}.zarr")
     req = resolve_request(
         "base",
         task="synthetic",
@@ -40,15 +62,23 @@ def _base(home: Path, make_store, name: str, seed: int = 0) -> Path:
     return req.out_dir
 
 
-@pytest.fixture
-def inputs(home, make_store):
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
     """A tiny base, two correction batches (different offsets: different label statistics)
-    and a residual trained on the first."""
-    base = _base(home, make_store, "base")
-    first = make_store(home / "c0.zarr", n=3, mode="delta", offset_m=(0, 0, 0.01))
-    second = make_store(home / "c1.zarr", n=3, mode="delta", offset_m=(0.02, 0, 0.03))
-    r0 = train(_request(first, base, home / "r0", seed=1)).out_dir  # other initial weights
-    return base, first, second, r0
+    and a residual trained on the first; built once for the module (the tests only read them
+    and write their runs elsewhere)."""
+    d = tmp_path_factory.mktemp("warm-start")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        base = _base(d, "base")
+        first = _store(d / "c0.zarr", mode="delta", offset_m=(0, 0, 0.01))
+        second = _store(d / "c1.zarr", mode="delta", offset_m=(0.02, 0, 0.03))
+        r0 = train(_request(first, base, d / "r0", seed=1)).out_dir  # other initial weights
+        other_base = _base(d, "other-base", seed=1)
+    finally:
+        torch.set_num_threads(threads)
+    return base, first, second, r0, other_base
 
 
 def _request(store, base, out, init=None, lr=3e-4, seed=0, method="compliant-residual", **options):
@@ -70,7 +100,7 @@ def _weights(d: Path) -> dict[str, torch.Tensor]:
 
 
 def test_a_warm_started_residual_starts_from_the_checkpoints_weights_and_normalisers(home, inputs):
-    base, _, second, r0 = inputs
+    base, _, second, r0, _ = inputs
     # lr 1e-12: an Adam step moves each weight by ~lr, so what is saved is the start itself.
     warm = train(_request(second, base, home / "warm", init=r0, lr=1e-12)).out_dir
     cold = train(_request(second, base, home / "cold", lr=1e-12)).out_dir
@@ -85,7 +115,7 @@ def test_a_warm_started_residual_starts_from_the_checkpoints_weights_and_normali
 
 
 def test_a_finetune_trains_from_there_and_records_the_chain_in_its_lineage(home, inputs):
-    base, first, second, r0 = inputs
+    base, first, second, r0, _ = inputs
     # lookahead 'auto' with an initial residual: its look-ahead (20 ms), not an estimate.
     r1 = train(_request(second, base, home / "r1", init=r0, lookahead_ms="auto")).out_dir
     assert not all(torch.allclose(_weights(r1)[k], _weights(r0)[k]) for k in _weights(r0))
@@ -107,7 +137,7 @@ def test_a_finetune_trains_from_there_and_records_the_chain_in_its_lineage(home,
 
 
 def test_train_requests_saved_before_init_residual_still_load(home, inputs):
-    base, first, _, r0 = inputs
+    base, first, _, r0, _ = inputs
     saved = json.loads((r0 / "train_request.json").read_text())
     assert saved["init_residual"] is None
     del saved["init_residual"]  # as written before the field existed
@@ -117,9 +147,8 @@ def test_train_requests_saved_before_init_residual_still_load(home, inputs):
     assert TrainRequest.from_json(again.to_json()) == again and again.init_residual == r0
 
 
-def test_an_initial_residual_that_does_not_fit_is_refused_by_name(home, inputs, make_store):
-    base, _, second, r0 = inputs
-    other_base = _base(home, make_store, "other-base", seed=1)
+def test_an_initial_residual_that_does_not_fit_is_refused_by_name(home, inputs):
+    base, _, second, r0, other_base = inputs
     wrong_task = home / "wrong-task"
     shutil.copytree(r0, wrong_task)
     cfg = json.loads((wrong_task / "config.json").read_text())
@@ -150,7 +179,7 @@ def test_an_initial_residual_that_does_not_fit_is_refused_by_name(home, inputs, 
 def test_crdagger_train_init_residual(home, inputs):
     from crdagger.cli.main import app
 
-    base, _, second, r0 = inputs
+    base, _, second, r0, _ = inputs
     runner = CliRunner()
     common = ["train", "--method", "compliant-residual", "--task", "synthetic", "--data"]
     common += [str(second), "--base", str(base), "--lookahead-ms", "20", "--no-track"]
