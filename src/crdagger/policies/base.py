@@ -18,12 +18,22 @@ A base trained with ``--obs-force`` (``force_window > 0``) also needs the contac
 with every observation, ``observe(obs, wrench)`` with ``wrench`` ``(force_window, 6)`` sampled
 every ``force_stride`` control ticks (the stack keeps that ring; see
 :mod:`crdagger.policies.diffusion`).
+
+A base trained on wrist-camera images (``image_shape`` set, ``crdagger train --obs image``)
+needs the frame taken at each observation, ``observe(obs, image=rgb)`` with ``rgb (H, W, 3)``
+uint8 (the runtime's ``physics.episode["image"]`` under ``RuntimeConfig(obs="image")``). Its
+history is then an :class:`ObsFrames` (low-dim ``(To, Do)`` and frames ``(To, H, W, 3)``)
+instead of an array; :meth:`~BasePolicy.act`, :meth:`~BasePolicy.encode` and the batched
+:meth:`~BasePolicy.act_episodes` / :meth:`~BasePolicy.encode_episodes` take either kind
+(:func:`stack_histories` stacks several along a new batch axis).
 """
 
 from __future__ import annotations
 
 import os
 from collections import deque
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -32,30 +42,74 @@ from crdagger import geometry
 from crdagger.policies.checkpoint import CheckpointInfo, load_policy, read_checkpoint
 from crdagger.policies.diffusion import DiffusionPolicy
 
-__all__ = ["BasePolicy", "ObsHistory"]
+__all__ = ["BasePolicy", "ObsFrames", "ObsHistory", "stack_histories"]
+
+
+class ObsFrames(NamedTuple):
+    """An image policy's observation history: ``lowdim (To, Do)`` float32 and the wrist-camera
+    frames taken with them, ``image (To, H, W, 3)`` uint8 (both with a leading batch axis when
+    batched)."""
+
+    lowdim: np.ndarray
+    image: np.ndarray
+
+
+def stack_histories(histories: Sequence[np.ndarray | ObsFrames]) -> np.ndarray | ObsFrames:
+    """Several episodes' histories along a new batch axis: ``(B, To, Do)``, or an
+    :class:`ObsFrames` of ``(B, To, Do)`` and ``(B, To, H, W, 3)``."""
+    if histories and isinstance(histories[0], ObsFrames):
+        return ObsFrames(
+            np.stack([h.lowdim for h in histories]), np.stack([h.image for h in histories])
+        )
+    return np.stack(histories)
 
 
 class ObsHistory:
     """The last ``n_steps`` observation frames, oldest first; before ``n_steps`` frames have
-    arrived the oldest is repeated (as the training samples are padded at an episode's start)."""
+    arrived the oldest is repeated (as the training samples are padded at an episode's start).
+    With ``image_shape`` each frame comes with its camera frame, kept the same way."""
 
-    def __init__(self, n_steps: int, obs_dim: int):
-        self.n_steps, self.obs_dim = n_steps, obs_dim
+    def __init__(self, n_steps: int, obs_dim: int, image_shape: tuple[int, int, int] | None = None):
+        self.n_steps, self.obs_dim, self.image_shape = n_steps, obs_dim, image_shape
         self._frames: deque[np.ndarray] = deque(maxlen=n_steps)
+        self._images: deque[np.ndarray] = deque(maxlen=n_steps)
 
     def reset(self) -> None:
         self._frames.clear()
+        self._images.clear()
 
-    def push(self, obs: np.ndarray) -> np.ndarray:
-        """Add one frame ``(Do,)``; return the stacked history ``(To, Do)`` float32."""
+    def push(self, obs: np.ndarray, image: np.ndarray | None = None) -> np.ndarray | ObsFrames:
+        """Add one frame ``(Do,)`` (and its ``image (H, W, 3)`` uint8 where the history has
+        images); return the stacked history ``(To, Do)`` float32, or an :class:`ObsFrames`."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (self.obs_dim,):
             raise ValueError(f"observation must be ({self.obs_dim},), got {obs.shape}")
-        if not self._frames:
-            self._frames.extend([obs] * self.n_steps)
+        if self.image_shape is not None:
+            if image is None:
+                raise ValueError(
+                    f"this base policy sees the wrist camera: pass the frame {self.image_shape} "
+                    "uint8 with every observation (the runtime has it under "
+                    'RuntimeConfig(obs="image"), i.e. --obs image)'
+                )
+            image = np.asarray(image)
+            if image.shape != self.image_shape or image.dtype != np.uint8:
+                raise ValueError(
+                    f"camera frame must be {self.image_shape} uint8, got {image.shape} "
+                    f"{image.dtype}"
+                )
+            # A copy: the runtime reuses its frame buffer.
+            self._push(self._images, image.copy())
+        self._push(self._frames, obs)
+        lowdim = np.stack(self._frames)
+        if self.image_shape is None:
+            return lowdim
+        return ObsFrames(lowdim, np.stack(self._images))
+
+    def _push(self, ring: deque[np.ndarray], x: np.ndarray) -> None:
+        if not ring:
+            ring.extend([x] * self.n_steps)
         else:
-            self._frames.append(obs)
-        return np.stack(self._frames)
+            ring.append(x)
 
 
 class BasePolicy:
@@ -81,7 +135,7 @@ class BasePolicy:
         self.seed = seed
         self.num_inference_steps = num_inference_steps
         c = model.config
-        self.history = ObsHistory(c.n_obs_steps, c.obs_dim)
+        self.history = ObsHistory(c.n_obs_steps, c.obs_dim, c.image_shape)
         self._gen = torch.Generator().manual_seed(seed)
 
     @classmethod
@@ -128,6 +182,12 @@ class BasePolicy:
         return self.model.config.force_stride
 
     @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """``(H, W, 3)`` of the camera frame :meth:`observe` needs with each observation
+        (``None``: a low-dim policy)."""
+        return self.model.config.image_shape
+
+    @property
     def horizon(self) -> int:
         return self.model.config.horizon
 
@@ -153,11 +213,20 @@ class BasePolicy:
         self.history.reset()
         self._gen.manual_seed(self.seed)
 
-    def observe(self, obs: np.ndarray, wrench: np.ndarray | None = None) -> np.ndarray:
+    def observe(
+        self,
+        obs: np.ndarray,
+        wrench: np.ndarray | None = None,
+        image: np.ndarray | None = None,
+    ) -> np.ndarray | ObsFrames:
         """Push one observation (the task's, ``(Do - 6 W,)``) and, for a base with force input,
-        its wrench window ``wrench (W, 6)``, oldest first; returns the stacked history
-        ``(To, Do)``."""
-        return self.history.push(self.frame(obs, wrench))
+        its wrench window ``wrench (W, 6)``, oldest first, and for an image base the camera
+        frame ``image (H, W, 3)`` uint8; returns the stacked history ``(To, Do)`` (an image
+        base: :class:`ObsFrames`). A low-dim base ignores ``image``, so one runtime call serves
+        both kinds when the episode renders the camera."""
+        return self.history.push(
+            self.frame(obs, wrench), image if self.image_shape is not None else None
+        )
 
     def frame(self, obs: np.ndarray, wrench: np.ndarray | None = None) -> np.ndarray:
         """One network input frame ``(Do,)``: the task observation, then the flattened wrench
@@ -185,7 +254,18 @@ class BasePolicy:
         return np.concatenate([np.asarray(obs, dtype=np.float32).ravel(), w.ravel()])
 
     # -- inference -----------------------------------------------------------------------------
-    def _as_batch(self, obs_history: np.ndarray) -> tuple[torch.Tensor, bool]:
+    def _as_batch(
+        self, obs_history: np.ndarray | ObsFrames
+    ) -> tuple[torch.Tensor, torch.Tensor | None, bool]:
+        """``(obs (B, To, Do), image (B, To, H, W, 3) or None, single)`` tensors."""
+        images = None
+        if isinstance(obs_history, ObsFrames):
+            obs_history, images = obs_history
+        elif self.image_shape is not None:
+            raise ValueError(
+                "this base policy sees the wrist camera: pass the ObsFrames history that "
+                "observe(obs, image=frame) returns"
+            )
         x = np.asarray(obs_history, dtype=np.float32)
         single = x.ndim == 2
         x = x[None] if single else x
@@ -196,25 +276,44 @@ class BasePolicy:
             )
         if not np.all(np.isfinite(x)):
             raise ValueError("obs_history contains NaN or inf")
-        return torch.from_numpy(x), single
+        img = None
+        if images is not None:
+            im = np.asarray(images)
+            im = im[None] if single else im
+            if im.dtype != np.uint8 or im.shape[:2] != x.shape[:2]:
+                raise ValueError(
+                    f"the history's images must be uint8 with the same (B, To) {x.shape[:2]} "
+                    f"as its observations, got {im.shape} {im.dtype}"
+                )
+            img = torch.from_numpy(np.ascontiguousarray(im))
+        return torch.from_numpy(x), img, single
 
-    def act_pose9(self, obs_history: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """``(To, Do)`` -> ``(Ta, 9)`` pose9 plan (or batched ``(B, To, Do)`` -> ``(B, Ta, 9)``).
+    def act_pose9(
+        self, obs_history: np.ndarray | ObsFrames, noise: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(To, Do)`` -> ``(Ta, 9)`` pose9 plan (or batched ``(B, To, Do)`` -> ``(B, Ta, 9)``;
+        an image base takes the :class:`ObsFrames` history).
 
         ``noise`` ``([B,] Ta, 9)`` fixes the DDIM start; otherwise it is drawn from the policy's
         seeded generator."""
-        obs, single = self._as_batch(obs_history)
+        obs, image, single = self._as_batch(obs_history)
         z = None
         if noise is not None:
             z = torch.as_tensor(np.asarray(noise, dtype=np.float32))
             z = z[None] if single else z
         out = self.model.sample(
-            obs, noise=z, generator=self._gen, num_inference_steps=self.num_inference_steps
+            obs,
+            image=image,
+            noise=z,
+            generator=self._gen,
+            num_inference_steps=self.num_inference_steps,
         )
         a = out.double().numpy()
         return a[0] if single else a
 
-    def act(self, obs_history: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+    def act(
+        self, obs_history: np.ndarray | ObsFrames, noise: np.ndarray | None = None
+    ) -> np.ndarray:
         """``(To, Do)`` -> ``(Ta, 4, 4)`` planned ``T_world_tcp`` (batched: ``(B, Ta, 4, 4)``)."""
         return geometry.pose9_to_matrix(self.act_pose9(obs_history, noise))
 
@@ -225,7 +324,9 @@ class BasePolicy:
         return torch.randn((1, c.horizon, c.action_dim), generator=self._gen)
 
     @staticmethod
-    def act_episodes(policies: list[BasePolicy], histories: list[np.ndarray]) -> np.ndarray:
+    def act_episodes(
+        policies: list[BasePolicy], histories: list[np.ndarray | ObsFrames]
+    ) -> np.ndarray:
         """One plan for each of several episodes' policies in one network call:
         ``(B, Ta, 4, 4)``. Each episode's noise comes from its own generator, so an episode's
         plan does not depend on which others share the batch beyond float rounding (a batch of
@@ -234,21 +335,24 @@ class BasePolicy:
         if any(p.model is not model for p in policies):
             raise ValueError("act_episodes: the policies must share one model")
         noise = torch.cat([p.draw_noise() for p in policies]).numpy()
-        return policies[0].act(np.stack(histories), noise)
+        return policies[0].act(stack_histories(histories), noise)
 
     @staticmethod
-    def encode_episodes(policies: list[BasePolicy], histories: list[np.ndarray]) -> np.ndarray:
+    def encode_episodes(
+        policies: list[BasePolicy], histories: list[np.ndarray | ObsFrames]
+    ) -> np.ndarray:
         """:meth:`encode` of several episodes' histories in one call ``(B, E)`` (the policies
         must share one model)."""
         model = policies[0].model
         if any(p.model is not model for p in policies):
             raise ValueError("encode_episodes: the policies must share one model")
-        return policies[0].encode(np.stack(histories))
+        return policies[0].encode(stack_histories(histories))
 
-    def encode(self, obs_history: np.ndarray) -> np.ndarray:
-        """Observation embedding ``(To, Do) -> (E,)`` (batched ``(B, E)``), as the residual
-        sees it."""
-        obs, single = self._as_batch(obs_history)
+    def encode(self, obs_history: np.ndarray | ObsFrames) -> np.ndarray:
+        """Observation embedding ``(To, Do) -> (E,)`` (batched ``(B, E)``; an image base takes
+        the :class:`ObsFrames` history and its frozen image encoder sees the frames), as the
+        residual sees it."""
+        obs, image, single = self._as_batch(obs_history)
         with torch.no_grad():
-            e = self.model.encode(obs).numpy()
+            e = self.model.encode(obs, image).numpy()
         return e[0] if single else e

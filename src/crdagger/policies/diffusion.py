@@ -1,9 +1,23 @@
-"""The diffusion base policy: DDPM training, DDIM inference (Chi et al. 2023), low-dim input.
+"""The diffusion base policy: DDPM training, DDIM inference (Chi et al. 2023), low-dim input and
+optionally wrist-camera images.
 
 Shapes (B batch, To = ``n_obs_steps`` observation frames, Do = obs width, Ta = ``horizon``
 action frames, Da = ``action_dim``)::
 
     obs: (B, To, Do) raw  --encode-->  (B, E)  --denoise x16 (DDIM)-->  action: (B, Ta, Da) raw
+    [image: (B, To, H, W, 3) uint8]  (with ``image_shape``)
+
+With ``image_shape = (H, W, 3)`` (``crdagger train --method base --obs image``) every
+observation frame also has the wrist camera's RGB frame taken at the same tick (the store's
+``image`` stream; the runtime's ``physics.episode["image"]``). Each frame goes through a compact
+CNN (:class:`~crdagger.policies.nets.ImageEncoder`: GroupNorm, spatial-softmax keypoints) to
+``image_feature_dim`` features, which are concatenated with that frame's normalised low-dim
+values (the proprioception) before the observation MLP, as Diffusion Policy's multi-modal
+encoder does; the CNN trains end to end with the diffusion loss. Pixels are scaled to
+``[-1, 1]`` (no statistics: nothing to fit), and training shifts each sample's frames by a
+random offset of up to ``image_shift_px`` (replicate padding, DrQ's form of Diffusion Policy's
+random crop; never at inference). The residual reuses this encoder frozen: ``encode(obs,
+image)`` is its embedding.
 
 Actions in and out (``compute_loss``'s labels, ``sample``'s result) are absolute TCP poses
 ``T_world_tcp`` as pose9 ``[x, y, z, r11..r13, r21..r23]`` (position [m] in the world/task frame +
@@ -48,7 +62,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from crdagger.policies.nets import ConditionalUnet1D, ObsEncoder
+from crdagger.policies.nets import ConditionalUnet1D, ImageEncoder, ObsEncoder
 from crdagger.policies.normalizer import Normalizer
 
 __all__ = [
@@ -114,6 +128,14 @@ class DiffusionConfig:
             (module docstring; its ``6 W`` values are part of ``obs_dim``); 0 (checkpoints
             without this key): none, position only.
         force_stride: control ticks between the window's samples.
+        image_shape: ``(H, W, 3)`` of the wrist-camera frames the policy sees with every
+            observation frame; ``None`` (checkpoints without this key): no image, the low-dim
+            policy.
+        image_channels: widths of the image CNN's 3x3 convolutions (stride 2 but the last).
+        image_keypoints: spatial-softmax keypoints ``K`` (the CNN's output is ``2 K`` wide
+            before its linear layer).
+        image_feature_dim: features per frame concatenated with the low-dim frame.
+        image_shift_px: largest random shift of a training sample's frames [px] (0: none).
     """
 
     obs_dim: int
@@ -141,6 +163,11 @@ class DiffusionConfig:
     timestep_spacing: str = "trailing"
     force_window: int = 0
     force_stride: int = 4
+    image_shape: tuple[int, int, int] | None = None
+    image_channels: tuple[int, ...] = (16, 32, 64, 64)
+    image_keypoints: int = 32
+    image_feature_dim: int = 64
+    image_shift_px: int = 4
 
     def __post_init__(self) -> None:
         for name in ("obs_dim", "n_obs_steps", "horizon", "action_dim", "embed_dim"):
@@ -168,6 +195,27 @@ class DiffusionConfig:
             self, "rel_positions", tuple((int(i), int(g)) for i, g in self.rel_positions)
         )
         object.__setattr__(self, "obs_rotations", tuple(int(i) for i in self.obs_rotations))
+        object.__setattr__(self, "image_channels", tuple(int(c) for c in self.image_channels))
+        if self.image_shape is not None:
+            shape = tuple(int(x) for x in self.image_shape)
+            if len(shape) != 3 or shape[2] != 3 or min(shape[:2]) < 8:
+                raise ValueError(
+                    f"image_shape must be (height, width, 3) with sides >= 8 px, got "
+                    f"{self.image_shape}"
+                )
+            object.__setattr__(self, "image_shape", shape)
+            if not self.image_channels or any(c % self.n_groups for c in self.image_channels):
+                raise ValueError(
+                    f"image_channels {self.image_channels} must be non-empty and each divisible "
+                    f"by n_groups {self.n_groups}"
+                )
+            if self.image_keypoints < 1 or self.image_feature_dim < 1:
+                raise ValueError("image_keypoints and image_feature_dim must be >= 1")
+            if not 0 <= self.image_shift_px < min(shape[:2]) // 2:
+                raise ValueError(
+                    f"image_shift_px must be in 0..{min(shape[:2]) // 2 - 1}, "
+                    f"got {self.image_shift_px}"
+                )
         if self.timestep_spacing not in ("leading", "trailing"):
             raise ValueError(
                 f"timestep_spacing must be leading or trailing, got {self.timestep_spacing!r}"
@@ -214,6 +262,8 @@ class DiffusionConfig:
         d = dataclasses.asdict(self)
         d["rel_positions"] = [list(x) for x in self.rel_positions]
         d["obs_rotations"] = list(self.obs_rotations)
+        d["image_channels"] = list(self.image_channels)
+        d["image_shape"] = None if self.image_shape is None else list(self.image_shape)
         return d
 
     @classmethod
@@ -286,13 +336,16 @@ def cosine_betas(n: int, max_beta: float = 0.999) -> torch.Tensor:
 
 class NoisyBatch(NamedTuple):
     """One training draw: normalised ``obs (B, To, Do)``, clean ``x0 (B, Ta, Da)``, ``noise``
-    like ``x0``, steps ``k (B,)`` and ``x_k = sqrt(a_k) x0 + sqrt(1 - a_k) noise``."""
+    like ``x0``, steps ``k (B,)``, ``x_k = sqrt(a_k) x0 + sqrt(1 - a_k) noise`` and, for an
+    image policy, the frames as the CNN takes them, ``image (B, To, 3, H, W)`` in ``[-1, 1]``
+    (randomly shifted in training mode). :meth:`DiffusionPolicy.embed` encodes it."""
 
     obs: torch.Tensor
     x0: torch.Tensor
     noise: torch.Tensor
     k: torch.Tensor
     x_k: torch.Tensor
+    image: torch.Tensor | None = None
 
 
 class DDIMSampler:
@@ -341,10 +394,11 @@ class DDIMSampler:
 
 
 class DiffusionPolicy(nn.Module):
-    """Observation encoder + conditional U-Net denoiser + normalisers.
+    """Observation encoder (+ image encoder) + conditional U-Net denoiser + normalisers.
 
-    ``encode(obs (B, To, Do)) -> (B, E)``; ``sample(obs (B, To, Do)) -> (B, Ta, Da)`` raw pose9;
-    ``compute_loss(batch)`` with ``batch = {"obs": (B, To, Do), "action": (B, Ta, Da)}`` raw.
+    ``encode(obs (B, To, Do)[, image]) -> (B, E)``; ``sample(obs (B, To, Do), image=...) -> (B,
+    Ta, Da)`` raw pose9; ``compute_loss(batch)`` with ``batch = {"obs": (B, To, Do), "action":
+    (B, Ta, Da)}`` raw, plus ``"image": (B, To, H, W, 3)`` uint8 for an image policy.
     """
 
     def __init__(self, config: DiffusionConfig):
@@ -353,7 +407,10 @@ class DiffusionPolicy(nn.Module):
         self.obs_normalizer = Normalizer(c.obs_dim)
         n_act = c.horizon * c.action_dim if c.action_norm == "per_index" else c.action_dim
         self.action_normalizer = Normalizer(n_act)
-        self.encoder = ObsEncoder(c.obs_dim, c.n_obs_steps, c.embed_dim, c.encoder_hidden)
+        image_width = 0 if c.image_shape is None else c.image_feature_dim
+        self.encoder = ObsEncoder(
+            c.obs_dim + image_width, c.n_obs_steps, c.embed_dim, c.encoder_hidden
+        )
         self.denoiser = ConditionalUnet1D(
             c.action_dim,
             c.embed_dim,
@@ -362,6 +419,17 @@ class DiffusionPolicy(nn.Module):
             n_groups=c.n_groups,
             step_embed_dim=c.step_embed_dim,
         )
+        # Built after the low-dim networks, so a low-dim policy draws its initial weights
+        # exactly as before the image encoder existed.
+        self.image_encoder: ImageEncoder | None = None
+        if c.image_shape is not None:
+            self.image_encoder = ImageEncoder(
+                c.image_shape[:2],
+                c.image_channels,
+                c.image_keypoints,
+                c.image_feature_dim,
+                c.n_groups,
+            )
         ac = torch.cumprod(1 - cosine_betas(c.num_train_timesteps), dim=0)
         # Derived from the config, so not saved: a checkpoint holds only learned state + stats.
         self.register_buffer("alphas_cumprod", ac.float(), persistent=False)
@@ -450,9 +518,13 @@ class DiffusionPolicy(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
     def freeze_encoder(self) -> None:
-        """Freeze the observation encoder (finetuning); its normaliser is fixed anyway."""
+        """Freeze the observation encoder and the image encoder (finetuning); the normaliser
+        is fixed anyway."""
         for p in self.encoder.parameters():
             p.requires_grad_(False)
+        if self.image_encoder is not None:
+            for p in self.image_encoder.parameters():
+                p.requires_grad_(False)
 
     # -- the pieces ----------------------------------------------------------------------------
     def _check_obs(self, obs: torch.Tensor) -> None:
@@ -462,10 +534,58 @@ class DiffusionPolicy(nn.Module):
                 f"obs must be (B, To={c.n_obs_steps}, Do={c.obs_dim}), got {tuple(obs.shape)}"
             )
 
-    def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        """Observation embedding: raw ``obs (B, To, Do)`` -> ``(B, E)``."""
+    def _image_input(
+        self,
+        image: torch.Tensor | None,
+        batch: int,
+        generator: torch.Generator | None = None,
+        shift: bool = False,
+    ) -> torch.Tensor | None:
+        """uint8 ``(B, To, H, W, 3)`` -> the CNN's input ``(B, To, 3, H, W)`` in ``[-1, 1]``
+        (``None`` for a low-dim policy); ``shift``: each sample's frames moved together by one
+        random offset of up to ``image_shift_px`` (from ``generator``)."""
+        c = self.config
+        if c.image_shape is None:
+            if image is not None:
+                raise ValueError("this policy has no image input: pass no image")
+            return None
+        want = (batch, c.n_obs_steps, *c.image_shape)
+        if image is None:
+            raise ValueError(
+                f"this policy sees the wrist camera: pass image (B, To, H, W, 3) = {want} uint8"
+            )
+        if tuple(image.shape) != want or image.dtype != torch.uint8:
+            raise ValueError(f"image must be {want} uint8, got {tuple(image.shape)} {image.dtype}")
+        x = image.permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0
+        p = c.image_shift_px
+        if not shift or p == 0:
+            return x
+        B, To, C, H, W = x.shape
+        padded = F.pad(x.flatten(0, 1), (p, p, p, p), mode="replicate")
+        padded = padded.view(B, To, C, H + 2 * p, W + 2 * p)
+        off = torch.randint(0, 2 * p + 1, (B, 2), generator=generator).tolist()
+        return torch.stack(
+            [padded[b, :, :, dy : dy + H, dx : dx + W] for b, (dy, dx) in enumerate(off)]
+        )
+
+    def _embed(self, obs_n: torch.Tensor, image: torch.Tensor | None) -> torch.Tensor:
+        """Normalised ``obs (B, To, Do)`` and CNN-ready ``image`` -> ``(B, E)``."""
+        if self.image_encoder is None:
+            return self.encoder(obs_n)
+        B, To = obs_n.shape[:2]
+        feats = self.image_encoder(image.flatten(0, 1)).view(B, To, -1)  # type: ignore[union-attr]
+        return self.encoder(torch.cat([obs_n, feats], dim=-1))
+
+    def embed(self, nb: NoisyBatch) -> torch.Tensor:
+        """The observation embedding ``(B, E)`` of a :meth:`noisy_batch` (with gradients)."""
+        return self._embed(nb.obs, nb.image)
+
+    def encode(self, obs: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        """Observation embedding: raw ``obs (B, To, Do)`` (and, for an image policy, ``image
+        (B, To, H, W, 3)`` uint8) -> ``(B, E)``. Never augmented."""
         self._check_obs(obs)
-        return self.encoder(self.obs_normalizer.normalize(self.transform_obs(obs)))
+        img = self._image_input(image, obs.shape[0])
+        return self._embed(self.obs_normalizer.normalize(self.transform_obs(obs)), img)
 
     def predict_noise(self, x_k: torch.Tensor, k: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         """``eps(x_k (B, Ta, Da) normalised, k (B,), emb (B, E)) -> (B, Ta, Da)``."""
@@ -488,14 +608,15 @@ class DiffusionPolicy(nn.Module):
         a = self.alphas_cumprod[k][:, None, None]
         x_k = a.sqrt() * x0 + (1 - a).sqrt() * noise
         obs_n = self.obs_normalizer.normalize(self.transform_obs(obs))
-        return NoisyBatch(obs_n, x0, noise, k, x_k)
+        image = self._image_input(batch.get("image"), obs.shape[0], generator, self.training)
+        return NoisyBatch(obs_n, x0, noise, k, x_k, image)
 
     def compute_loss(
         self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """DDPM loss: MSE between predicted and drawn noise (normalised action space)."""
         nb = self.noisy_batch(batch, generator)
-        eps = self.predict_noise(nb.x_k, nb.k, self.encoder(nb.obs))
+        eps = self.predict_noise(nb.x_k, nb.k, self.embed(nb))
         loss = F.mse_loss(eps, nb.noise)
         return loss, {"loss": float(loss.detach())}
 
@@ -505,18 +626,19 @@ class DiffusionPolicy(nn.Module):
         self,
         obs: torch.Tensor,
         *,
+        image: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
     ) -> torch.Tensor:
-        """DDIM: raw ``obs (B, To, Do)`` -> raw actions ``(B, Ta, Da)`` (absolute pose9 whatever
-        the ``action_frame``).
+        """DDIM: raw ``obs (B, To, Do)`` (and ``image (B, To, H, W, 3)`` uint8 for an image
+        policy) -> raw actions ``(B, Ta, Da)`` (absolute pose9 whatever the ``action_frame``).
 
         Deterministic given the initial ``noise (B, Ta, Da)`` (drawn from ``generator`` if not
         given), so a saved and reloaded policy reproduces its actions exactly.
         """
         c = self.config
-        emb = self.encode(obs)
+        emb = self.encode(obs, image)
         shape = (obs.shape[0], c.horizon, c.action_dim)
         x = torch.randn(shape, generator=generator) if noise is None else noise.clone()
         if tuple(x.shape) != shape:

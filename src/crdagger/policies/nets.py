@@ -1,5 +1,6 @@
-"""Network blocks of the diffusion base policy: the observation encoder and the conditional
-1-D temporal U-Net (after Diffusion Policy's ``ConditionalUnet1D``, Chi et al. 2023).
+"""Network blocks of the diffusion base policy: the observation encoder, the wrist-camera image
+encoder and the conditional 1-D temporal U-Net (after Diffusion Policy's ``ConditionalUnet1D``,
+Chi et al. 2023).
 
 Why a temporal U-Net and not a transformer on 2 CPU cores: every layer is a 1-D convolution over
 32 time steps (cost linear in the horizon, well served by oneDNN), it has no attention or
@@ -16,7 +17,14 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["ConditionalUnet1D", "ObsEncoder", "SinusoidalPosEmb"]
+__all__ = [
+    "ConditionalUnet1D",
+    "ImageEncoder",
+    "ObsEncoder",
+    "SinusoidalPosEmb",
+    "SpatialSoftmax",
+    "spatial_expectation",
+]
 
 
 class ObsEncoder(nn.Module):
@@ -44,6 +52,90 @@ class ObsEncoder(nn.Module):
                 f"obs must be (B, {self.n_obs_steps}, {self.obs_dim}), got {tuple(obs.shape)}"
             )
         return self.net(obs.flatten(1))
+
+
+def spatial_expectation(logits: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """``(N, K, H, W)`` keypoint score maps -> ``(N, K, 2)`` expected ``(x, y)`` image
+    coordinates in ``[-1, 1]`` (x left to right, y top to bottom) under
+    ``softmax(logits / temperature)`` over the ``H W`` pixels: a peaked map gives its peak's
+    coordinates, a flat one the image centre ``(0, 0)``."""
+    n, k, h, w = logits.shape
+    p = torch.softmax(logits.flatten(2) / temperature, dim=-1).view(n, k, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, dtype=p.dtype, device=p.device)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=p.dtype, device=p.device)
+    x = (p.sum(2) * xs).sum(-1)  # marginal over rows, then E[x]
+    y = (p.sum(3) * ys).sum(-1)
+    return torch.stack([x, y], dim=-1)
+
+
+class SpatialSoftmax(nn.Module):
+    """robomimic's keypoint layer (Levine et al. 2016, "End-to-end training of deep visuomotor
+    policies"): a 1x1 convolution to ``K`` score maps, then each map's soft-argmax
+    (:func:`spatial_expectation`) with a learned temperature. ``(N, C, H, W) -> (N, 2 K)``.
+
+    Why keypoints and not global pooling: the residual must tell *where* the gear sits against
+    the axis, and average pooling throws the position away; ``2 K`` coordinates keep it in a
+    vector a few dozen wide."""
+
+    def __init__(self, in_channels: int, n_keypoints: int):
+        super().__init__()
+        self.n_keypoints = n_keypoints
+        self.proj = nn.Conv2d(in_channels, n_keypoints, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))  # temperature 1 at the start
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return spatial_expectation(self.proj(x), self.log_temperature.exp()).flatten(1)
+
+
+class ImageEncoder(nn.Module):
+    """A compact CNN for one wrist-camera frame, robomimic / Diffusion Policy style with every
+    BatchNorm a GroupNorm (as Diffusion Policy does: batch statistics interact badly with the
+    EMA weights, and a frame's features must not depend on the others in its batch).
+
+    ``image: (N, 3, H, W)`` float in ``[-1, 1]`` -> ``(N, feature_dim)``. 3x3 convolutions
+    (``channels``, each followed by GroupNorm and ReLU), stride 2 in every one but the last
+    (96 px -> 12 x 12 maps with four layers), then :class:`SpatialSoftmax` and a linear layer.
+    Sized for 2 CPU cores rather than a ResNet-18 (11 M parameters, ~1.8 GFLOP a 224 px frame):
+    the default is ~60 k parameters and ~12 M multiply-adds a 96 px frame (measured cost in
+    ``benchmarks/bench_image_policy.py``).
+    """
+
+    def __init__(
+        self,
+        image_hw: tuple[int, int],
+        channels: Sequence[int] = (16, 32, 64, 64),
+        n_keypoints: int = 32,
+        feature_dim: int = 64,
+        n_groups: int = 8,
+    ):
+        super().__init__()
+        if not channels:
+            raise ValueError("the image encoder needs at least one convolution")
+        if any(c % n_groups for c in channels):
+            raise ValueError(f"every image channel width must be divisible by {n_groups} groups")
+        self.image_hw = (int(image_hw[0]), int(image_hw[1]))
+        self.feature_dim = feature_dim
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i, c in enumerate(channels):
+            stride = 2 if i < len(channels) - 1 else 1
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=stride, padding=1),
+                nn.GroupNorm(n_groups, c),
+                nn.ReLU(),
+            ]
+            c_in = c
+        self.conv = nn.Sequential(*layers)
+        self.keypoints = SpatialSoftmax(c_in, n_keypoints)
+        self.out = nn.Linear(2 * n_keypoints, feature_dim)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if image.ndim != 4 or tuple(image.shape[1:]) != (3, *self.image_hw):
+            raise ValueError(
+                f"image must be (N, 3, {self.image_hw[0]}, {self.image_hw[1]}), "
+                f"got {tuple(image.shape)}"
+            )
+        return self.out(self.keypoints(self.conv(image)))
 
 
 class SinusoidalPosEmb(nn.Module):

@@ -24,6 +24,13 @@ the contact-wrench window appended, ``(Do + 6 W,)``: ``robot/wrench_contact`` at
 that is a multiple of ``force_stride`` (rows before the episode's start repeat its first),
 as :class:`crdagger.runtime.stack.PolicyStack` keeps it (:func:`wrench_windows`).
 
+With ``SampleConfig.image = True`` (an image base, ``crdagger train --obs image``) a sample
+also has ``image (To, H, W, 3)`` uint8: the ``image`` stream's frames of the same observation
+ticks (the stream's ``t`` equals the ``obs`` stream's; checked). The frames are kept in RAM as
+uint8 (one copy, indexed like the observation rows; never float, never per sample): 150 demos
+of ~46 frames at 96x96 are ~190 MB, fine here. A store without an ``image`` stream is refused,
+naming ``crdagger collect --obs image``.
+
 "Resampled" means the robot sample nearest in time (500 Hz: within 1 ms), so no rotation
 interpolation is needed. Lazy enough for thousands of episodes: each episode is read once
 (``obs`` and two columns of ``robot``: ``t`` and the label pose), and only what samples need is
@@ -54,8 +61,10 @@ __all__ = [
     "EpisodeSource",
     "SampleConfig",
     "build_base_dataset",
+    "episode_images",
     "label_column_for",
     "obs_spec_of",
+    "image_shape_of",
     "split_episodes",
     "store_identity",
     "training_episodes",
@@ -96,6 +105,7 @@ class SampleConfig:
         action_dt_s: time between label poses [s].
         force_window: contact-wrench samples appended to every observation row (0: none).
         force_stride: robot rows (control ticks) between those samples.
+        image: also cut the wrist-camera frames of the observation ticks (``image`` stream).
     """
 
     n_obs_steps: int = 2
@@ -103,6 +113,7 @@ class SampleConfig:
     action_dt_s: float = 0.1
     force_window: int = 0
     force_stride: int = 4
+    image: bool = False
 
     def __post_init__(self) -> None:
         if self.n_obs_steps < 1 or self.horizon < 1 or not self.action_dt_s > 0:
@@ -151,11 +162,51 @@ def label_column_for(mode: str, correction_label: str = "pose_meas") -> str | No
     return None
 
 
+NO_IMAGES_HINT = (
+    "an image policy trains on wrist-camera frames: record them with "
+    "`crdagger collect --obs image` (or train a low-dim policy: --obs lowdim)"
+)
+
+
+def image_shape_of(stores: Sequence[Any]) -> tuple[int, int, int]:
+    """The ``(H, W, 3)`` frame shape the stores share (what an image base is built for).
+    Raises ValueError naming a store without an ``image`` stream, or the stores' differing
+    shapes."""
+    shapes = {}
+    for s in stores:
+        shape = getattr(s, "image_shape", None)
+        if shape is None:
+            raise ValueError(f"store {s.path} has no image stream; {NO_IMAGES_HINT}")
+        shapes[tuple(int(x) for x in shape)] = s.path
+    if len(shapes) > 1:
+        raise ValueError(f"the stores' camera frames differ in size: {sorted(shapes)}")
+    return next(iter(shapes))
+
+
+def episode_images(src: EpisodeSource, i: int, t_obs: np.ndarray) -> np.ndarray:
+    """Episode ``i``'s camera frames ``(n, H, W, 3)`` uint8, one per observation row (``t_obs``
+    the ``obs`` stream's times; ValueError naming the episode when the frames are missing or
+    at other ticks)."""
+    try:
+        im = src.read(i, "image", ["t", "rgb"])
+    except KeyError:  # MissingStreamError is one: the episode was recorded without the camera
+        raise ValueError(
+            f"episode {i} of {src.path} has no image stream; {NO_IMAGES_HINT}"
+        ) from None
+    t_im = np.asarray(im["t"], dtype=np.float64)
+    if t_im.shape != t_obs.shape or not np.allclose(t_im, t_obs, rtol=0, atol=1e-6):
+        raise ValueError(
+            f"episode {i} of {src.path}: its {len(t_im)} image frames are not at its "
+            f"{len(t_obs)} observation ticks"
+        )
+    return np.asarray(im["rgb"], dtype=np.uint8)
+
+
 def _episode_arrays(
     item: EpisodeItem, cfg: SampleConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``obs (n, Do) f32, poses (m, 9) f32, obs_idx (n, To) i32, pose_idx (n, Ta) i32``
-    (indices local to this episode)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``obs (n, Do) f32, poses (m, 9) f32, obs_idx (n, To) i32, pose_idx (n, Ta) i32,
+    images (n, H, W, 3) u8 or None`` (indices local to this episode)."""
     src, i = item.source, item.episode
     if item.label not in LABEL_COLUMNS:
         raise ValueError(f"label column must be one of {LABEL_COLUMNS}, got {item.label!r}")
@@ -171,6 +222,7 @@ def _episode_arrays(
     t_obs, obs = np.asarray(o["t"], dtype=np.float64), np.asarray(o["obs"], dtype=np.float32)
     t_rob, pose7 = np.asarray(r["t"], dtype=np.float64), np.asarray(r[item.label])
     n = len(t_obs)
+    images = episode_images(src, i, t_obs) if cfg.image else None
     if W and n and len(t_rob):
         ww = wrench_windows(t_obs, t_rob, r["wrench_contact"], W, cfg.force_stride)
         obs = np.concatenate([obs.reshape(n, -1), ww], axis=1)
@@ -180,6 +232,7 @@ def _episode_arrays(
             np.zeros((0, 9), np.float32),
             np.zeros((0, cfg.n_obs_steps), np.int32),
             np.zeros((0, cfg.horizon), np.int32),
+            None if images is None else images[:0],
         )
     k = np.arange(n)
     obs_idx = np.clip(k[:, None] + np.arange(-cfg.n_obs_steps + 1, 1)[None, :], 0, n - 1)
@@ -194,6 +247,7 @@ def _episode_arrays(
         poses,
         obs_idx.astype(np.int32),
         pose_idx.reshape(rows.shape).astype(np.int32),
+        images,
     )
 
 
@@ -201,7 +255,8 @@ class BaseDataset:
     """Base-policy samples from a list of episodes, all in a few compact arrays.
 
     ``batch(indices) -> {"obs": (B, To, Do) float32, "action": (B, Ta, 9) float32}`` (raw,
-    unnormalised; the policy normalises). ``episode_of[n]`` is the :class:`EpisodeItem` index of
+    unnormalised; the policy normalises), plus ``"image": (B, To, H, W, 3)`` uint8 with
+    ``cfg.image`` (gathered per batch from the one uint8 copy of the frames). ``episode_of[n]`` is the :class:`EpisodeItem` index of
     sample ``n``. Implements the fit loop's ``BatchSource``.
     """
 
@@ -213,11 +268,11 @@ class BaseDataset:
     ):
         self.cfg = cfg or SampleConfig()
         self.items = list(items)
-        obs, poses, oi, pi, ep = [], [], [], [], []
+        obs, poses, oi, pi, ep, images = [], [], [], [], [], []
         n_obs = n_pose = 0
         width = None
         for e, item in enumerate(self.items):
-            o, p, a, b = _episode_arrays(item, self.cfg)
+            o, p, a, b, im = _episode_arrays(item, self.cfg)
             if len(o):
                 if width is None:
                     width = o.shape[1]
@@ -231,6 +286,14 @@ class BaseDataset:
                 oi.append(a + n_obs)
                 pi.append(b + n_pose)
                 ep.append(np.full(len(o), e, np.int32))
+                if im is not None:
+                    if images and im.shape[1:] != images[0].shape[1:]:
+                        raise ValueError(
+                            f"camera frames {im.shape[1:]} in episode {item.episode} of "
+                            f"{item.source.path} differ from {images[0].shape[1:]} in the "
+                            "other episodes"
+                        )
+                    images.append(im)
                 n_obs, n_pose = n_obs + len(o), n_pose + len(p)
             if on_episode is not None:
                 on_episode(e + 1, len(self.items))
@@ -242,17 +305,28 @@ class BaseDataset:
         self._obs_idx = torch.from_numpy(np.concatenate(oi)).long()
         self._pose_idx = torch.from_numpy(np.concatenate(pi)).long()
         self.episode_of = np.concatenate(ep)
+        self._images = torch.from_numpy(np.concatenate(images)) if self.cfg.image else None
         self.sample_weights: np.ndarray | None = None
+
+    @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """``(H, W, 3)`` of the samples' camera frames (``None`` without ``cfg.image``)."""
+        return None if self._images is None else tuple(self._images.shape[1:])  # type: ignore[return-value]
 
     def __len__(self) -> int:
         return len(self._obs_idx)
 
-    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+    def batch(self, indices: np.ndarray, images: bool = True) -> dict[str, torch.Tensor]:
+        """The samples at ``indices``; ``images=False`` leaves the frames out (normaliser
+        statistics over every sample need only the low-dim part)."""
         idx = torch.as_tensor(np.asarray(indices), dtype=torch.long)
-        return {
+        out = {
             "obs": self._obs[self._obs_idx[idx]],
             "action": self._poses[self._pose_idx[idx]],
         }
+        if images and self._images is not None:
+            out["image"] = self._images[self._obs_idx[idx]]
+        return out
 
     def all_obs(self) -> torch.Tensor:
         """Every stored observation frame ``(N_frames, Do)`` (for normaliser statistics)."""
@@ -263,10 +337,10 @@ class BaseDataset:
         return self._poses
 
     def nbytes(self) -> int:
-        return sum(
-            t.numel() * t.element_size()
-            for t in (self._obs, self._poses, self._obs_idx, self._pose_idx)
-        )
+        tensors = [self._obs, self._poses, self._obs_idx, self._pose_idx]
+        if self._images is not None:
+            tensors.append(self._images)
+        return sum(t.numel() * t.element_size() for t in tensors)
 
 
 def build_base_dataset(

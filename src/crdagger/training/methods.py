@@ -322,6 +322,7 @@ def _diffusion_run(
         mcfg.action_dt_s,
         force_window=mcfg.force_window,
         force_stride=mcfg.force_stride,
+        image=mcfg.image_shape is not None,
     )
     train_ds = BaseDataset(train_items, scfg)
     val_ds = BaseDataset(val_items, scfg) if val_items else None
@@ -338,7 +339,7 @@ def _diffusion_run(
         if mcfg.legacy:
             model.fit_normalizers(train_ds.all_obs(), train_ds.all_actions())
         else:  # statistics of the representation: over whole samples
-            every = train_ds.batch(np.arange(len(train_ds)))
+            every = train_ds.batch(np.arange(len(train_ds)), images=False)
             model.fit_normalizers(every["obs"], every["action"])
 
     loss_fn = None
@@ -364,6 +365,13 @@ def _diffusion_run(
             "stride_ticks": mcfg.force_stride,
             "width": 6 * mcfg.force_window,
             "layout": "after the task fields, oldest sample first, [fx fy fz tx ty tz] each",
+        }
+    if mcfg.image_shape is not None:
+        # The camera frame that comes with every observation frame (model_config.image_*).
+        obs_spec["image"] = {
+            "source": "image/rgb",
+            "shape": list(mcfg.image_shape),
+            "dtype": "uint8",
         }
     action_spec = {
         "fields": [["tcp_pose9", 9]],
@@ -443,9 +451,9 @@ class _KLRegularisedLoss:
         from torch.nn import functional as F
 
         nb = model.noisy_batch(batch, generator)
-        eps = model.predict_noise(nb.x_k, nb.k, model.encoder(nb.obs))
+        eps = model.predict_noise(nb.x_k, nb.k, model.embed(nb))
         with torch.no_grad():
-            eps_base = self.base.predict_noise(nb.x_k, nb.k, self.base.encoder(nb.obs))
+            eps_base = self.base.predict_noise(nb.x_k, nb.k, self.base.embed(nb))
         diffusion = F.mse_loss(eps, nb.noise)
         kl = F.mse_loss(eps, eps_base)
         loss = diffusion + self.weight * kl

@@ -6,7 +6,11 @@ at deployment (same rows, same strides, same reference), so what the network see
 is what it sees when running:
 
 - ``embedding`` ``(E,)``: the frozen base encoder on the observation history at the latest
-  observation at or before the query (histories padded by repeating the first frame);
+  observation at or before the query (histories padded by repeating the first frame); for a
+  base on wrist-camera images the history's camera frames go through its frozen image encoder
+  too (the paper's residual "directly uses the base policy's frozen image encoder"). Each
+  distinct history is encoded once (one 10 Hz history serves five 50 Hz queries), in chunks of
+  ``EMBED_CHUNK`` histories, so an episode's frames never sit in memory as floats at once;
 - ``poses`` ``(P, 9)``: measured TCP poses at the query and P-1 earlier queries, relative to
   the base reference at the query (pose9 of ``inv(T_base) @ T_meas``); with
   ``base_action=False`` (the contact-blind arm) relative to the measured pose at the query
@@ -30,10 +34,11 @@ import torch
 from crdagger import geometry
 from crdagger.data.samplers import SamplerConfig, sample_weights
 from crdagger.policies.residual import ResidualGeometry
-from crdagger.training.datasets import training_episodes, wrench_windows
+from crdagger.training.datasets import episode_images, training_episodes, wrench_windows
 
 ROBOT_FIELDS = ("t", "pose_meas", "pose_ref", "wrench_contact")
 LABEL_FIELDS = ("delta_pose9", "wrench", "train")
+EMBED_CHUNK = 256
 
 
 class ResidualDataError(ValueError):
@@ -101,6 +106,23 @@ def _base_poses(store, i: int, t: np.ndarray, pose_ref: np.ndarray, reference: s
         b = store.read(i, "base_commands")
         return base_reference(t, b["t"], b["poses"], b["pose_t"])
     return geometry.pose7_to_matrix(pose_ref)
+
+
+def _embeddings(base, store, i: int, t_obs, frames: np.ndarray, h_rows: np.ndarray) -> np.ndarray:
+    """``base.encode`` of each query's history ``frames[h_rows]`` (``h_rows (Q, To)``), with
+    the episode's camera frames for an image base; ``(Q, E)``."""
+    from crdagger.policies.base import ObsFrames
+
+    uniq, inverse = np.unique(h_rows, axis=0, return_inverse=True)
+    images = None
+    if getattr(base, "image_shape", None) is not None:
+        images = episode_images(store, i, np.asarray(t_obs, dtype=np.float64))
+    out = []
+    for a in range(0, len(uniq), EMBED_CHUNK):
+        rows = uniq[a : a + EMBED_CHUNK]
+        hist = frames[rows] if images is None else ObsFrames(frames[rows], images[rows])
+        out.append(base.encode(hist))
+    return np.concatenate(out)[inverse.reshape(-1)]
 
 
 def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> ResidualData:
@@ -176,7 +198,7 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
                     obs["t"], rob["t"], rob["wrench_contact"], base.force_window, base.force_stride
                 )
                 frames = np.concatenate([frames.reshape(len(frames), -1), ww], axis=1)
-            emb.append(base.encode(frames[h_rows]))
+            emb.append(_embeddings(base, store, i, obs["t"], frames, h_rows))
             # Labels at the 5 frame times.
             a_rows = np.clip(
                 q[:, None] + rows_per_query * (np.arange(g.horizon)[None] + 1), 0, n - 1
