@@ -44,9 +44,9 @@ The studies (variants; what is shared; what differs):
     ``small-batches`` retrains each update on every batch so far by default (``cumulative =
     true``: the same data and epochs as the one-batch arm, only its collection differs: the
     later batches are collected with the intermediate residual running).
-    ``small-batches-newest`` trains each update on the newest batch only, whatever
-    ``cumulative`` says — the closest ``run_dagger`` offers to the paper's small-batch arm,
-    which finetuned on the newest data (run_dagger trains from scratch; it has no warm start).
+    ``small-batches-newest`` finetunes the previous round's residual on the newest batch only,
+    whatever ``cumulative`` says — the paper's small-batch arm, where catastrophic forgetting
+    can happen (``DaggerConfig.finetune``).
 ``multi-batch``  1, 2, 3 batches of ``episodes``: one DAgger run of ``rounds`` rounds per seed,
     every round's residual evaluated.
 ``tracking``  eq. 1 vs eq. 2 × look-ahead off (0 ms) / on (the latency estimated from the
