@@ -251,14 +251,16 @@ class _ScriptedPerson:
                     v.perturb.active = 0
                 self.session.key_callback(KEY_SPACE)
                 self._released = True
-            if self.shot_path is not None and self.shot is None and t >= self.t_shot:
-                self.shot = _screenshot(self.shot_path)
+            blank = self.shot is None or self.shot.std() < 10
+            if self.shot_path is not None and blank and self.t_shot <= t < 1.35:
+                self.shot = _screenshot(self.shot_path)  # again while blank (a slow first frame)
         return self.mouse.read(t, physics)
 
     def close(self):
         pass
 
 
+@pytest.mark.slow  # two real-time episodes in the viewer (10-40 s on a loaded 2-core machine)
 @pytest.mark.skipif(shutil.which("xwd") is None, reason="xwd is missing (apt-get install x11-apps)")
 def test_viewer_drag_and_space_under_xvfb_store_a_person_correction(gear, xvfb, tmp_path):
     persons = []
