@@ -287,3 +287,20 @@ def test_a_missing_spacemouse_or_hidapi_is_a_clear_error(monkeypatch, error, mes
     monkeypatch.setitem(sys.modules, "pyspacemouse", types.SimpleNamespace(open=open_))
     with pytest.raises(RuntimeError, match=message):
         SpaceMouse(Keys())
+
+
+def test_make_device_builds_each_named_device():
+    from crdagger.human.devices import DEVICES, make_device
+
+    class _Session:
+        def perturb_state(self):
+            return None
+
+    keys = Keys()
+    assert make_device("viewer", keys, _Session()).name == "viewer"
+    assert make_device("keyboard", keys).name == "keyboard"
+    assert set(DEVICES) == {"viewer", "keyboard", "spacemouse"}
+    with pytest.raises(ValueError, match="unknown device 'joystick'"):
+        make_device("joystick", keys)
+    with pytest.raises(ValueError, match="needs the viewer window"):
+        make_device("viewer", keys, None)

@@ -474,3 +474,18 @@ def open_spacemouse():
             f"no SpaceMouse found ({e}): plug it in, and on Linux give your user read and write "
             "access to its /dev/hidraw* node (a udev rule for vendor 256f or 046d)"
         ) from None
+
+
+def make_device(name: str, keys: Keys, session=None, caps: HumanConfig | None = None):
+    """The device ``--device NAME`` names (:data:`DEVICES`), reading the viewer's ``keys``
+    and, for the mouse, the viewer ``session``; a SpaceMouse's full deflection is the cap."""
+    if name == "viewer":
+        if session is None:
+            raise ValueError("the viewer mouse needs the viewer window")
+        return ViewerMouse(session.perturb_state, keys)
+    if name == "keyboard":
+        return Keyboard(keys)
+    if name == "spacemouse":
+        c = caps or HumanConfig()
+        return SpaceMouse(keys, max_force_n=c.max_force_n, max_torque_nm=c.max_torque_nm)
+    raise ValueError(f"unknown device {name!r}; valid: {', '.join(DEVICES)}")
