@@ -26,13 +26,16 @@ from crdagger.sim.robot import FaultInjection
 from crdagger.sim.tasks import get_task
 
 FAULTS = "spike:0.005,dropout:0.01,jitter-ms:4,seed:3"
+# The gear runs are the un-meshed gear: `gear-insert` before issue 14, now
+# `gear-insert-nomesh`. Its meta digests changed with that name alone (the recorded task);
+# every stream kept its digest.
 RUNS = {
-    "gear-insert/expert": ("gear-insert", "expert", 2, None),
-    "gear-insert/delta": ("gear-insert", "delta", 2, None),
-    "gear-insert/delta+faults": ("gear-insert", "delta", 1, FAULTS),
+    "gear-insert/expert": ("gear-insert-nomesh", "expert", 2, None),
+    "gear-insert/delta": ("gear-insert-nomesh", "delta", 2, None),
+    "gear-insert/delta+faults": ("gear-insert-nomesh", "delta", 1, FAULTS),
     "book-flip/expert": ("book-flip", "expert", 1, None),
     "book-flip/delta": ("book-flip", "delta", 1, None),
-    "gear-insert/stack": ("gear-insert", "stack", 1, None),
+    "gear-insert/stack": ("gear-insert-nomesh", "stack", 1, None),
 }
 
 # Computed on commit 8d4a77a, before the speed work of issue 18; the robot streams of the
@@ -45,14 +48,14 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "53074b67fbf51600",
             "obs": "4cb6ddd9fbe2f721",
             "robot": "1efb472f18b7cbd0",
-            "meta": "20bcbcd113ef395f",
+            "meta": "a894725f7ea512fc",
         },
         {
             "buttons": "bcd43db257bff39a",
             "human_wrench": "0361beb984d86eea",
             "obs": "4f368614c2344715",
             "robot": "9a52738534d6ca87",
-            "meta": "19345fc63c7558e0",
+            "meta": "8afffe8312c8a989",
         },
     ],
     "gear-insert/delta": [
@@ -61,14 +64,14 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "5fc6d57414d7f509",
             "obs": "09af5b84aad669af",
             "robot": "d01fe15ce7efa832",
-            "meta": "989eb5e5c9eb63e4",
+            "meta": "ede22fb7d14c6c46",
         },
         {
             "buttons": "875272f5e926cf0c",
             "human_wrench": "56f14a7aa7a0e678",
             "obs": "7ce3d0600b4889e8",
             "robot": "a3192bd44559e282",
-            "meta": "707f357315a00d64",
+            "meta": "62d8d687e89c7c2a",
         },
     ],
     "gear-insert/delta+faults": [
@@ -77,7 +80,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "04a99466827bb6be",
             "obs": "95faf7c8190c8297",
             "robot": "11941e3fb42b7f83",
-            "meta": "bfdf70db6755b530",
+            "meta": "5f2bc8063e1b2543",
         }
     ],
     "book-flip/expert": [
@@ -106,7 +109,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "obs": "d82b42a135b890c9",
             "residual": "01ee4c28c0abf6be",
             "robot": "715790c5aa9315f5",
-            "meta": "1c1bc92042e24931",
+            "meta": "05b61acfe92a177e",
         }
     ],
 }

@@ -5,19 +5,27 @@ from crdagger.sim.tasks import TASKS, get_task, task_names
 
 
 def test_registry_names_and_unknown_task_lists_choices():
-    assert task_names() == ["gear-insert", "book-flip", "belt-assembly", "cable-routing"]
+    assert task_names() == [
+        "gear-insert",
+        "book-flip",
+        "belt-assembly",
+        "gear-insert-nomesh",
+        "cable-routing",
+    ]
     with pytest.raises(
-        KeyError, match="valid tasks: gear-insert, book-flip, belt-assembly, cable-routing"
+        KeyError,
+        match="valid tasks: gear-insert, book-flip, belt-assembly, gear-insert-nomesh, cable-routing",
     ):
         get_task("peg")
 
 
 # Each task's number of fixed test cases and stages (the paper's: 20 rollouts and 3 stages for
-# gear and book, 32 rollouts and 4 stages for the belt).
+# gear and book, 32 rollouts and 4 stages for the belt; the meshing gear adds `meshed`).
 SIZES = {
-    "gear-insert": (20, 3),
+    "gear-insert": (20, 4),
     "book-flip": (20, 3),
     "belt-assembly": (32, 4),
+    "gear-insert-nomesh": (20, 3),
     "cable-routing": (20, 3),
 }
 

@@ -28,6 +28,7 @@ drops the lock when the writer dies, so a SIGKILL never leaves a store locked.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import errno
 import fcntl
@@ -68,6 +69,7 @@ from crdagger.data.schema import (
     chunk_rows_for,
     schema_description,
 )
+from crdagger.sim.task_revisions import current_revision, recorded_task
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -227,6 +229,7 @@ class EpisodeStore:
                 "format": FORMAT_NAME,
                 "crdagger_schema_version": SCHEMA_VERSION,
                 "task": task,
+                "task_revision": current_revision(task),
                 "obs_width": None,
                 "created_utc": _now_utc(),
                 "streams": schema_description(),
@@ -315,7 +318,9 @@ class EpisodeStore:
 
     @property
     def task(self) -> str:
-        return str(self._attrs["task"])
+        """The task the store was recorded on (a renamed task's old records read by their new
+        name: :mod:`crdagger.sim.task_revisions`)."""
+        return recorded_task(str(self._attrs["task"]), self._attrs.get("task_revision"))
 
     @property
     def obs_width(self) -> int | None:
@@ -398,7 +403,10 @@ class EpisodeStore:
 
     def meta(self, i: int) -> EpisodeMeta:
         """The :class:`EpisodeMeta` of episode ``i``."""
-        return EpisodeMeta.from_json(self._episode_attrs_of(i)[EPISODE_META_KEY])
+        meta = EpisodeMeta.from_json(self._episode_attrs_of(i)[EPISODE_META_KEY])
+        if meta.task == self._attrs["task"] != self.task:  # an episode of a renamed task
+            meta = dataclasses.replace(meta, task=self.task)
+        return meta
 
     def streams(self, i: int) -> list[str]:
         """Names of the streams recorded in episode ``i``."""

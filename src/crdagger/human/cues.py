@@ -28,9 +28,11 @@ class GearCue:
     teeth are within 2 mm of the neighbour's tops (or on them) more than 0.2 mm off a gap (the
     slide-in window: half the backlash plus the chamfer), the human turns the handle about
     the tool z axis toward the nearest gap while pressing lightly down (3 N): the target is the
-    measured orientation turned by ``-offset / r``. Fixed once the teeth are 0.5 mm into the
-    gaps (then it lets go of the twist: twisting on with engaged flanks presses them together —
-    8 N·m is 500 N on a flank at 16 mm — and friction holds the gear up). Turning the
+    measured orientation turned by ``-offset / r``; once the teeth are 0.5 mm into the gaps it
+    keeps them centred in the gaps (so the teeth's flanks are not pressed together: 8 N·m is
+    500 N on a flank at 16 mm, and friction would hold the gear up) and brings it down to the
+    seat. Fixed once the gear is seated: let go earlier and, in delta mode, the robot
+    turns back to the policy's reference and presses the flanks together itself. Turning the
     gear by up to half a pitch (5.6°) against the controller's 70 N·m/rad takes up to ~7 N·m,
     so this human's torque cap is 8 N·m (a firm twist of a handle; also the controller's
     torque-spring cap); the un-meshed gear keeps the default cap, which it never reaches.
@@ -48,7 +50,12 @@ class GearCue:
             from crdagger.sim.tasks import gear_mesh
 
             self._gm = gear_mesh
-            self.human = HumanConfig(max_force_n=12.0, max_torque_nm=8.0, stiffness_nm_per_rad=50.0)
+            self.human = HumanConfig(
+                max_force_n=12.0,
+                max_torque_nm=8.0,
+                stiffness_nm_per_rad=50.0,
+                damping_nm_s_per_rad=3.0,
+            )
 
     def reset(self, physics) -> None:
         pass
@@ -85,7 +92,9 @@ class GearCue:
             return None  # still above the teeth, or in line with a gap: it slides on
         target = T.copy()
         target[:3, :3] = T[:3, :3] @ _rot_z(-offset / gm.PITCH_RADIUS)
-        target[2, 3] = min(T_ref[2, 3], T[2, 3])
+        if dz <= gm.TOUCH_DZ - 0.0005 and abs(offset) < gm.CIRCULAR_PITCH / 4:
+            target[2, 3] = T[2, 3] - dz - gm.AXIS_HEIGHT  # teeth in the gaps: to the seat
+        # else: hold the height; the 3 N push is the light press while turning
         push = np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0])
         return Intent(T_target=target, push_world=push, reason="gear-unmeshed")
 
@@ -270,6 +279,7 @@ CUES = {
     "gear-insert": GearCue,
     "book-flip": BookCue,
     "belt-assembly": BeltCue,
+    "gear-insert-nomesh": GearCue,
     "cable-routing": CableCue,
 }
 

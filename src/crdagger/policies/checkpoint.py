@@ -34,6 +34,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from crdagger.sim.task_revisions import current_revision, recorded_task
+
 __all__ = [
     "CONFIG_FILE",
     "FORMAT",
@@ -167,6 +169,7 @@ def save_policy(
         "kind": kind,
         "model_config": cfg,
         "task": task,
+        "task_revision": current_revision(task),
         "obs_spec": obs_spec,
         "action_spec": action_spec,
         "data": data or [],
@@ -223,7 +226,7 @@ def read_checkpoint(directory: str | os.PathLike[str]) -> CheckpointInfo:
         return CheckpointInfo(
             path=d,
             kind=str(doc["kind"]),
-            task=str(doc["task"]),
+            task=recorded_task(str(doc["task"]), doc.get("task_revision")),
             model_config=dict(doc["model_config"]),
             obs_spec=dict(doc["obs_spec"]),
             action_spec=dict(doc["action_spec"]),

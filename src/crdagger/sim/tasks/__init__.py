@@ -32,8 +32,12 @@ def _registry() -> dict[str, type[Task]]:
     from crdagger.sim.tasks.book_flip import BookFlipTask
     from crdagger.sim.tasks.cable_routing import CableRoutingTask
     from crdagger.sim.tasks.gear_insert import GearInsertTask
+    from crdagger.sim.tasks.gear_mesh import GearMeshTask
 
-    return {t.name: t for t in (GearInsertTask, BookFlipTask, BeltAssemblyTask, CableRoutingTask)}
+    return {
+        t.name: t
+        for t in (GearMeshTask, BookFlipTask, BeltAssemblyTask, GearInsertTask, CableRoutingTask)
+    }
 
 
 TASKS: dict[str, type[Task]] = _registry()

@@ -1,4 +1,4 @@
-"""gear-insert: put a gear held by the tool onto a metal axis on a board (paper §5.1, the NIST
+"""gear-insert-nomesh (``gear-insert`` before meshing, issue 14): put a gear held by the tool onto a metal axis on a board (paper §5.1, the NIST
 board gear; board elevated 3 cm at test; 20 rollouts over 5 base locations).
 
 Geometry and why (DESIGN.md §8 prototype numbers, measured on this machine):
@@ -121,9 +121,13 @@ def _gear_tool() -> ToolSpec:
 
 
 class GearInsertTask(Task):
-    name: ClassVar[str] = "gear-insert"
+    """The gear without meshing: ``gear-insert`` before issue 14 (revision 1 of that name,
+    :mod:`crdagger.sim.task_revisions`), kept bit for bit; ``gear-insert`` now also meshes
+    (:mod:`crdagger.sim.tasks.gear_mesh`)."""
+
+    name: ClassVar[str] = "gear-insert-nomesh"
     description: ClassVar[str] = (
-        "insert a held gear onto a round axis (0.3 mm clearance, 0.5 mm chamfer); board raised 3 cm at test"
+        "insert a held gear onto a round axis (0.3 mm clearance, 0.5 mm chamfer), no meshing; board raised 3 cm at test"
     )
     stages: ClassVar[tuple[str, ...]] = ("aligned_over_axis", "started_on_axis", "fully_seated")
     why_position_only_fails: ClassVar[str] = (

@@ -369,7 +369,9 @@ class GearMeshExpert(GearExpert):
         seat = -AXIS_HEIGHT
         target = seat if self.use_force else seat - 0.003
         self._traj.add(_script.pose([0.0, 0.0, target], self._R), (z_from - target) / self._v_ins)
-        self._traj.hold(0.4)
+        # The stand-in keeps pressing where it stalls for longer, as a position-only base runs
+        # its plan to the timeout (a human correcting it gets the time a base leaves).
+        self._traj.hold(0.4 if self.source == "privileged" else 1.5)
         self._t_next = math.inf
         self._t_end = self._traj.end_time
 
