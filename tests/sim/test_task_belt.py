@@ -135,6 +135,45 @@ def test_orientation_stiffness_replaces_only_the_rotational_gains(task):
     assert base.stiffness.tolist() == [800.0, 900.0, 1000.0, 70.0, 60.0, 50.0]  # not mutated
 
 
+def _kinks_beside_the_fingers_deg(task):
+    """Lift the grasped belt 0.2 m off the board (1 s, then 0.5 s still); return the angles
+    [deg] by which the belt turns at the two ends of the held piece (vertices 1 and n-1)."""
+    case = task.test_case(0)
+    ph = task.make_physics(case)
+    task.reset(ph, np.random.default_rng(0))
+    T0 = ph.robot.tcp_pose()
+    steps = int(1.5 / ph.robot.dt_s)
+    for k in range(steps):
+        T = T0.copy()
+        T[2, 3] += 0.2 * min(1.0, k / (steps * 2 / 3))
+        ph.robot.command(T)
+        ph.robot.step()
+    assert task.grasped(ph) and np.isfinite(task.belt_points(ph)).all()
+    p = task.belt_points(ph)
+
+    def turn(a, b):
+        return math.degrees(
+            math.acos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))
+        )
+
+    return turn(p[1] - p[0], p[2] - p[1]), turn(p[-1] - p[0], p[-2] - p[-1])
+
+
+@pytest.mark.slow
+def test_the_grasp_clamps_the_belt_so_its_bending_acts(monkeypatch):
+    """The three stiff connect equalities clamp the held piece as a ``<pin>`` would, so the
+    belt's bending stiffness reaches past the fingers: lifted, the stiff belt turns at the held
+    piece's ends by about its own ring angle (360°/n), a limp one folds down there."""
+    from crdagger.sim.tasks import belt_assembly
+
+    n = 16
+    stiff = _kinks_beside_the_fingers_deg(BeltAssemblyTask(n_vertices=n))
+    monkeypatch.setattr(belt_assembly, "BELT_YOUNG_PA", 1.0)
+    limp = _kinks_beside_the_fingers_deg(BeltAssemblyTask(n_vertices=n))
+    assert max(stiff) < 1.5 * 360.0 / n, stiff
+    assert min(limp) > 60.0, limp
+
+
 def test_expert_assembles_the_belt_with_sane_physics(task):
     case = task.test_case(9)
     rec = run_episode(task, case, task.expert(case, np.random.default_rng(9)), seed=9)

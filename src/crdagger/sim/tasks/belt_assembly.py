@@ -25,13 +25,16 @@ Scene and why (each choice made from the paper's description and physics, before
 - Belt: a closed round-section belt, ``flexcomp dim=1 type=circle`` (MuJoCo 4.0), 4 mm thick,
   ``BELT_VERTICES`` vertices, rest length = the seated path on both grooves + 1.5 %
   (``BELT_SLACK``): nearly inextensible (``<edge equality="true">``, solref 2 ms), the slack
-  lets the gripper hold it ~5 mm outside a groove. Low bending: E = 4e7 Pa (a polyurethane
-  round belt) with ``section="circle"``, damping 5 ms. MEASURED on MuJoCo 4.0.1: a rod's
-  bending acts only when its clamped vertices are ``<pin>``-ned to a body; held by ``connect``
-  equalities the belt bends freely (a cantilever held that way hangs straight down), and a
-  circle flex gets no twist hinges. The grasp below uses connect equalities, so this belt's
-  bending stiffness is effectively zero while grasped — physically a very soft belt; it is
-  supported by the board and the pulleys, not by its stiffness.
+  lets the gripper hold it ~5 mm outside a groove. Bending: E = 4e7 Pa (a polyurethane
+  round belt) with ``section="circle"``, damping 5 ms: EI = 5e-4 N·m². MEASURED on MuJoCo
+  4.0.1 (session 5, /tmp/belt5/cant.py, circ.py): the bending acts in the grasp. Three
+  ``connect`` equalities as stiff as the grasp's (solref 2 ms) clamp a rod as a ``<pin>``
+  does: a 0.2 m cantilever of this section sags 85.6 mm held by them, 85.2 mm pinned (with
+  MuJoCo's default 20 ms solref the clamp gives way, its three vertices 5-9 mm apart in height,
+  and the rod hangs 224 mm: the "bends freely unless pinned" an earlier session recorded was
+  that soft clamp). This belt held by the task's grasp keeps its round shape in the air (lowest
+  point 72 mm below the fingers; 173 mm with E = 0). So the piece near the fingers is stiff, as
+  the paper's belt is near the gripper; a circle flex gets no twist hinges.
 - Integrator ``discrete`` (flex elasticity refuses implicit/implicitfast; Euler blew up,
   DESIGN.md §8), dt 1 ms (a belt dragged at 2 ms tunnelled), two physics steps per 2 ms
   control period. Belt contact solref 2 ms, solimp "0.999 0.9999 0.001" (did not tunnel).
@@ -54,8 +57,10 @@ Scene and why (each choice made from the paper's description and physics, before
   (bounded by the arm's 1000 N/m compliance). 6 N is the middle of that window (geometric
   mean of 3.2 and 10.9) and a light pinch: two silicone pads on polyurethane (μ ≈ 0.5) at 6 N
   grip. 4 N sat 0.8 N above a snag's pull, so a brush against a rim stripped the belt.
-- Orientation stiffness for this task: the authors' 25 N·m/rad (``ORIENTATION_STIFFNESS``);
-  the runtime does not read per-task gains yet.
+- Orientation stiffness for this task: the authors' 25 N·m/rad (``ORIENTATION_STIFFNESS``).
+  :meth:`BeltAssemblyTask.admittance` returns the runtime's gains with it on the three
+  rotational axes; the runtime does not call it yet (``run_episode`` builds its controller from
+  ``RuntimeConfig.admittance`` alone, 70 N·m/rad for every task). Measured both ways below.
 
 Test cases (32): 4 board positions × 4 grasp locations × 2 rollouts (each rollout its own seed:
 perception bias, start pose). A grasp location is where on the loop the gripper holds the belt
@@ -68,14 +73,20 @@ bias N(0, 1 mm) in x, y and N(0, 2.5 mm) in z (a thin belt over a pulley seen fr
 is "visually ambiguous" in height, paper §5.2), per-frame noise 0.5 mm.
 
 The start: the loop lies on the board around the small pulley, as if dropped over it, grasped
-at the point facing the big pulley. A loop hanging from the fingers was the first plan; with
-the connect grasp the belt has no bending stiffness (above), so it hangs straight down and
-cannot be lowered over a pulley — the start on the board is the physical alternative.
+at the point facing the big pulley. (A loop hanging from the fingers was the first plan, given
+up on the belief that the grasped belt had no bending stiffness; measured since, it has, above.
+The start on the board stays: the stages and the expert are built on it.)
 
 Expert and stand-in, measured (all 32 test cases, case ``i`` run as
 ``run_episode(task, case, task.expert(case, default_rng(i), source, use_force), seed=i)``):
 
-- Privileged expert 32/32; position-only stand-in (``source="observed"``,
+- Session 5, with this task's 25 N·m/rad (``RuntimeConfig(admittance=task.admittance(...))``):
+  privileged expert 31/32, position-only stand-in 32/32. The expert's failure (case 6) is
+  ``not seated``: released and in both grooves (159°, 200°) but a strand still sliding at
+  0.65 m/s when the episode ends, the failure the stand-in had at 70 N·m/rad below.
+  Neither of the paper's two failure modes (:meth:`BeltAssemblyTask.failure_mode`) occurs.
+- Sessions 3-4, at the runtime's 70 N·m/rad (the gains ``run_episode`` still uses): privileged
+  expert 32/32; position-only stand-in (``source="observed"``,
   ``use_force=False``) 30/32. Both stand-in failures (cases 22, 29) reach ``tightened``, are
   released in the pull-up and lie in both grooves, but a strand is still sliding into place
   when the episode ends (0.26-0.89 m/s; at rest and seated 0.1 s later): at 6 N the release
@@ -93,39 +104,66 @@ Expert and stand-in, measured (all 32 test cases, case ``i`` run as
   the top flange's height). The plan now follows the
   perception it would really have (pull: the small pulley's estimate and the tool's own
   height; slot: the big groove's estimate) and enters the slot from the side (below).
-- Neither failure mode of the paper shows: the height bias does not reach the slot. Over the
-  32 cases the stand-in's fingertip during the orbit sat 3.7-6.6 mm above the true groove
-  centre for biases of -5.3..+5.1 mm (the expert's: 3.2 mm in every case): a 10 mm spread of
-  the estimate became 3 mm of fingertip height. A belt brought too low rests on the lower
-  flange's rim, which lifts the compliant (1000 N/m) fingertip; one too high is pulled down
-  into the groove by the strand from the lower small pulley, and with no bending stiffness
-  (above) the belt beyond the fingertip conforms to the groove wherever the fingertip is.
-  The paper's belt keeps its shape near the fingers, so there the fingertip's height is the
-  belt's. MEASURED tolerance (stand-in, cases 0 and 6, the big groove's height estimate
-  forced off by a fixed amount): +8 and +12 mm both succeed (fingertip 7.6-10.7 mm above
-  the groove centre, the belt still pulled into the groove); -8 mm succeeds on case 0 (the
-  base lifts the fingertip to +3 mm) and fails on case 6 (fingertip held at -3.6 mm: the belt
-  never wraps the small pulley); -12 mm fails both (case 0 slots, then the belt comes off
-  both pulleys). So the slot misses only ≥ ~8 mm too low, 3.2 σ of the 2.5 mm bias.
-  Making the slot height-critical needs the held piece to bend stiffly (a ``<pin>``-ned
-  grasp, whose release is not a toggle), not a larger bias: open.
+- Neither failure mode of the paper shows at the task's bias, and the earlier explanation
+  (a belt limp past the fingers) was wrong: the grasp does clamp it (above). MEASURED at
+  25 N·m/rad (stand-in, the big groove's height estimate forced off by a fixed amount, cases 0
+  and 6): -4..+5 mm succeed on both; +6 mm misses on case 0 (succeeds on 6) and +8 mm on
+  case 0 (the belt held over the top flange, never in the groove over 30°: the paper's
+  "missing the slot by going too high above the pulley", here ``missed slotting``); -6 mm
+  fails on case 6 (the belt comes off both pulleys; case 0 succeeds, even at -8 mm). So
+  failures begin about 6 mm off either way, 2.4 σ of the 2.5 mm bias (1.6 % of episodes).
+- Why the window is that wide, traced (case 0, bias 0, belt vertex 0 = the fingertip): the
+  fingertip rides 5-7 mm above the groove centre through the whole orbit, ON the top flange,
+  at any estimate below about +6 mm. The expert's plan holds the grasped 24 mm piece across
+  the groove (radially: the loop's held end is perpendicular to its strands), so its inner
+  end, 12 mm inside the fingertip, lies on the top flange whatever the height, and lifts the
+  compliant fingertip (3-7 N up): over -6..+5 mm of estimate the fingertip moved only
+  ~0.3 mm per mm. The belt behind the fingers is pulled into the groove by the strand from
+  the lower small pulley, and the held piece drops in when released. The height decides
+  only once the fingertip clears the top flange (belt centre 7 mm over the groove centre:
+  half the groove + the flange + the belt's radius).
+- Tried and measured, not kept (expert, cases 0, 6, 11, 25 N·m/rad): the held piece turned
+  along the groove at the slot (yaw 90°, and the orbit yawing with it), so that it, not the
+  belt behind it, meets the slot: it then enters the slot at the right height (vertex 0
+  0.5 mm under the groove centre), but the other half of the loop must turn back at the
+  fingers and this 4 mm belt's bending (EI 5e-4 N·m²) drags the loop off the small pulley:
+  expert 1/3 (yaw 60°: 0/3, 45°: 0/1, -90°: 0/3). With a thinner softer belt (3 mm, 10 MPa,
+  5 mm grooves, 1.5 s settle): 0/3 (off the small pulley, or sliding at 0.4-0.6 m/s at the
+  end). A 0.5 % slack (radial hold, cases 0, 6, 11, 25): 0/4, all tightened, none seated at
+  the end. A height-critical slot needs a plan in which the held piece meets the slot
+  lengthwise without that hairpin (holding the belt at a strand, grasp angle near 90°, rather
+  than at the loop's end, is the next thing to try) — a change of the test cases' grasp
+  locations, so not made here.
 
-Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108):
-the grasped belt held still runs ~3.9 k physics steps/s inside the 500 Hz robot loop; a whole
-expert episode (7.7 s simulated, 15.3 k physics steps) takes 2.2-6 s wall, ~3 s typical
-(~5 k physics steps/s with the admittance loop, 2.5× real time).
-``crdagger collect --mode expert --task belt-assembly --episodes 10``: 10/10, 44 s for the
-10 episodes (56 s with start-up and tracking), other jobs running.
+Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108; dt
+1 ms, so an episode's physics steps are its simulated time / 1 ms): a whole expert episode
+(7.7-9 s simulated) costs 3.2-4.1 s of CPU, 2.0-2.5 k physics steps per CPU second with the
+500 Hz admittance loop, 2-2.5× real time per core (session 5, load average 8 on the 2 cores:
+wall 10-14 s per episode then, 27 s on average over the 32-case runs beside another run; an
+earlier session, quieter: ~3 s wall). (The earlier "15.3 k physics steps" for a 7.7 s episode
+counted two per millisecond.) ``crdagger collect --mode expert --task belt-assembly
+--episodes 10``: 10/10, 44 s for the 10 episodes (56 s with start-up and tracking), other jobs
+running (session 4).
 
 The simulated human's cue (:class:`crdagger.human.cues.BeltCue`): lifts or lowers a belt held
 outside the slot's height and presses it toward the pulley. MEASURED: on case 8 with its
 height estimate 12.7 mm too low (bias σ 6 mm) the stand-in alone stops at
 ``slotted_on_big_pulley``; corrected it reaches ``tightened``, but after the release the belt
-slides off the big pulley over ~2 s (stretch ≤ 1.5 %, no tunnelling; cause not found), so
-the episode still fails. At the task's 2.5 mm bias it corrects nothing (cases 0, 5, 6, 10).
+slides off the big pulley, so the episode still fails. Cause, traced (session 5): while the
+person holds the fingertip at the groove's height the belt's tension pulls it in to 26-27 mm
+from the axis, inside the rim, and the belt ahead of the fingers (vertices 2-6) is lying ON
+the top flange (centres 20 mm over the board: flange top + belt radius) while the held piece
+is in the groove; at 7.46 s a vertex sits 0.1 mm inside the rim between the flange's faces
+(the corrected :meth:`BeltAssemblyTask.tunnelled` flags it), and after the release that
+part is not in the groove and draws the rest off (wrap 164° → 133° in 1 s). Pressing only
+until the slot is found changed nothing (the press was already off: the belt was 43° in the
+groove before the correction began). So the cue's height correction is not what the paper's
+person does for a belt whose leading part is over the flange; at the task's 2.5 mm bias it
+corrects nothing (cases 0, 5, 6, 10).
 
-Not yet (issue 13): the per-task orientation stiffness in the runtime, a height-critical
-slot (above), why a corrected belt slides off after the release, items 3-5.
+Not yet (issue 13): the runtime reading :meth:`BeltAssemblyTask.admittance`; a
+height-critical slot (the measured window is ±6 mm of estimate, above, and the plan change it
+needs is open); a cue for a belt whose leading part lies on the flange; items 3-5.
 """
 
 from __future__ import annotations
@@ -291,8 +329,9 @@ class BeltAssemblyTask(Task):
         "as 'move along the pulley until the slot is found'. Belt slippage: the small pulley holds the "
         "belt under one 2 mm flange; pulled upward too far (the wrong way) the belt tilts over it and "
         "slips off, which the growing belt tension announces before it happens. "
-        "MEASURED here, neither happens at the 2.5 mm bias: the slot tolerates ~8 mm too low and "
-        "over 12 mm too high (the module docstring says why and what would change it)."
+        "MEASURED here, neither happens at the 2.5 mm bias: the slot tolerates about ±6 mm of height "
+        "estimate, because the held piece rides on the top flange at any height below it (the "
+        "module docstring says why and what would change it)."
     )
     obs_fields: ClassVar[tuple[tuple[str, int], ...]] = (
         ("tool_pose9", 9),
@@ -574,12 +613,10 @@ class BeltAssemblyTask(Task):
             if post:
                 solids += [(r + FLANGE_OVERHANG, 0.0, lo)]
             for rs, z0, z1 in solids:
-                # A centre more than half the belt's radius inside: deeper than contact allows.
-                if np.any(
-                    (rad < rs - BELT_RADIUS / 2)
-                    & (z > z0 + BELT_RADIUS / 2)
-                    & (z < z1 - BELT_RADIUS / 2)
-                ):
+                # A centre inside the solid: deeper in it than the belt's own radius, which
+                # contact never allows. (The first check, half a radius inside from every face,
+                # left no room in a 2 mm flange: the flanges were never checked.)
+                if np.any((rad < rs) & (z > z0) & (z < z1)):
                     return True
         return False
 
