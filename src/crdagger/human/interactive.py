@@ -8,7 +8,8 @@ field for field like a simulated one. It wraps a :class:`~crdagger.human.devices
 
 - paces the loop to wall-clock real time (it sleeps until the wall clock has caught up with
   simulated time: a person cannot react faster than real time, so the loop must not run
-  faster; when the machine is too slow it runs behind, and the real-time factor says so);
+  faster; when the machine is too slow it runs slower, the real-time factor on screen says
+  so, and the lag is not made up later by a burst faster than real time);
 - draws the overlay: the base policy's current plan as a ghost trajectory (the policy stack's
   latest plan, ``base_log``; for a scripted policy, its reference pose), the residual's offset
   when one runs (an arrow from the TCP, 10x, and its numbers), stage progress (latched for
@@ -36,6 +37,8 @@ from crdagger.sim.tasks.base import Policy
 
 SYNC_EVERY_TICKS = 8
 """Viewer sync and pacing period in 2 ms control ticks (16 ms: ~60 Hz)."""
+MAX_CATCH_UP_S = 0.016
+"""At most one frame of lag is made up by running faster than real time."""
 GHOST_RGBA = (0.2, 0.9, 1.0, 0.6)
 RESIDUAL_ARROW_GAIN = 10.0
 """The residual's position offset is drawn this many times longer than it is (mm -> cm)."""
@@ -282,9 +285,13 @@ class InteractiveHuman:
 
     def _frame(self, t_s: float, physics) -> None:
         if self.realtime:
-            ahead = t_s - (time.perf_counter() - self._wall0)
-            if ahead > 0:
-                time.sleep(ahead)
+            lag = (time.perf_counter() - self._wall0) - t_s
+            if lag < 0:
+                time.sleep(-lag)
+            elif lag > MAX_CATCH_UP_S:
+                # Behind (a base re-plan, a slow machine): forget the debt rather than run
+                # faster than real time to repay it — a person would see the robot jump ahead.
+                self._wall0 += lag - MAX_CATCH_UP_S
         now = time.perf_counter()
         if t_s - self._rtf_t >= 0.5:
             self._rtf = (t_s - self._rtf_t) / max(now - self._rtf_wall, 1e-9)
