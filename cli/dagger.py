@@ -42,6 +42,14 @@ def dagger(
             help="Train each round on every round's data (default) or only the newest batch.",
         ),
     ] = True,
+    finetune: Annotated[
+        bool,
+        typer.Option(
+            "--finetune",
+            help="With --latest-only: each round finetunes the previous round's residual (the "
+            "paper's small-batch update, where forgetting can happen).",
+        ),
+    ] = False,
     sampler: Annotated[
         str | None, typer.Option(help="uniform | around-onset | post-onset (default: post-onset).")
     ] = None,
@@ -76,6 +84,7 @@ def dagger(
             whole_episode=whole_episode,
             method=method,
             cumulative=cumulative,
+            finetune=finetune,
             options=residual_options(sampler=sampler, head=head),
             fit=FitConfig(epochs=epochs, seed=seed),
             seed=seed,

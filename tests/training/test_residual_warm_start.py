@@ -232,3 +232,12 @@ def test_dagger_finetune_trains_round_1_from_round_0_on_the_newest_store_only(ho
     # the same look-ahead both rounds (round 1 takes round 0's), as a finetune needs
     timing = [read_checkpoint(r.model).raw["residual_timing"] for r in (r0, r1)]
     assert timing[0] == timing[1]
+
+
+def test_dagger_cli_finetune_needs_latest_only(tmp_path, monkeypatch):
+    from crdagger.cli.main import app
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    args = ["dagger", "--task", "gear-insert", "--base", str(tmp_path / "b"), "--no-track"]
+    r = CliRunner().invoke(app, [*args, "--finetune"])
+    assert r.exit_code == 2 and "--latest-only" in plain(r.output)

@@ -67,7 +67,8 @@ class DaggerConfig:
         if self.finetune and self.cumulative:
             raise ValueError(
                 "finetune trains each round on the newest batch only, from the last round's "
-                "residual: set cumulative=False with it (cumulative rounds retrain from scratch)"
+                "residual: set cumulative=False (--latest-only) with it (cumulative rounds "
+                "retrain from scratch)"
             )
 
     def round_size(self, r: int) -> int:
