@@ -131,9 +131,12 @@ Expert and stand-in, measured (all 32 test cases, case ``i`` run as
   5 mm grooves, 1.5 s settle): 0/3 (off the small pulley, or sliding at 0.4-0.6 m/s at the
   end). A 0.5 % slack (radial hold, cases 0, 6, 11, 25): 0/4, all tightened, none seated at
   the end. A height-critical slot needs a plan in which the held piece meets the slot
-  lengthwise without that hairpin (holding the belt at a strand, grasp angle near 90°, rather
-  than at the loop's end, is the next thing to try) — a change of the test cases' grasp
-  locations, so not made here.
+  lengthwise without that hairpin. Probed: holding the belt at its +y strand (grasp angle
+  80-94°, the piece along the strand and so along the groove at the slot, no turn): 1 of 2
+  expert episodes succeeded with this plan's pull (to 70, 30 mm), 0 of 8 with pulls to
+  (90, 30) or (80, 0) mm, the loop slipping over the small pulley's one flange as the strand
+  is lifted (the paper's slippage, made by the plan). Making that work means new grasp
+  locations for the test cases and a new pull, so it is left open.
 
 Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 32 vertices, nv 108; dt
 1 ms, so an episode's physics steps are its simulated time / 1 ms): a whole expert episode
