@@ -119,6 +119,13 @@ def collect(
             help="With --interactive: viewer (Ctrl+right-drag the handle), keyboard (keypad nudges) or spacemouse (the package's spacemouse extra: pyspacemouse).",
         ),
     ] = "viewer",
+    batch: Annotated[
+        int | None,
+        typer.Option(
+            "--batch",
+            help="Episodes run in lockstep, the policy's networks called once per tick for all (default: 10 for a trained policy, 1 for the scripted ones; a trained policy's episodes then differ at float rounding).",
+        ),
+    ] = None,
     json: Annotated[
         bool, typer.Option("--json", help="Print machine-readable output only.")
     ] = False,
@@ -159,6 +166,8 @@ def collect(
         fail(str(e.args[0]))
     if interactive:
         _check_interactive(mode, device, whole_episode)
+        if batch not in (None, 1):
+            fail("--interactive runs one episode at a time: drop --batch")
     pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
     try:
         out = out or workspace.new_store_path(t.name, KIND[mode])
@@ -181,6 +190,7 @@ def collect(
         faults,
         obs,
         device,
+        **({} if interactive else {"batch": batch}),
     )
     if json:
         print_json(payload)
@@ -224,6 +234,7 @@ def _run(
     faults=None,
     obs="lowdim",
     device=None,
+    batch=None,
 ):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -243,6 +254,7 @@ def _run(
             seed=seed,
             case_seed=case_seed,
             whole_episode=whole_episode,
+            batch=batch,
             runtime=RuntimeConfig(faults=faults, obs=obs),
         )
     except ValueError as e:
@@ -259,6 +271,7 @@ def _run(
         "case_seed": case_seed,
         "seed": seed,
         "obs": obs,
+        "batch": cfg.batch,
     }
     tracker = get_tracker(no_track=no_track)
     with open_step(

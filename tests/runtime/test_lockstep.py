@@ -154,3 +154,27 @@ def test_collection_batch_defaults_to_one_for_scripted_policies():
     assert CollectConfig(mode="expert").batch == 1
     with pytest.raises(ValueError, match="batch"):
         CollectConfig(mode="delta", batch=0)
+
+
+def test_collect_cli_batch(tmp_path, monkeypatch):
+    import json
+
+    from textutil import plain
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+    from crdagger.data.store import EpisodeStore
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    base = ["collect", "--task", "gear-insert", "--mode", "none", "--policy", "degraded-expert"]
+    base += ["--episodes", "2", "--no-track"]
+    r = CliRunner().invoke(
+        app, [*base, "--batch", "2", "--out", str(tmp_path / "s.zarr"), "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    assert len(EpisodeStore.open(tmp_path / "s.zarr")) == 2 and json.loads(r.stdout)
+    r = CliRunner().invoke(app, [*base, "--batch", "0"])
+    assert r.exit_code == 2 and "batch must be >= 1" in plain(r.output)
+    delta = [a if a != "none" else "delta" for a in base]
+    r = CliRunner().invoke(app, [*delta, "--batch", "2", "--interactive"])
+    assert r.exit_code == 2 and "drop --batch" in plain(r.output)
