@@ -165,9 +165,9 @@ def collect(
     except KeyError as e:
         fail(str(e.args[0]))
     if interactive:
-        _check_interactive(mode, device, whole_episode)
         if batch not in (None, 1):
             fail("--interactive runs one episode at a time: drop --batch")
+        _check_interactive(mode, device, whole_episode)
     pol = "expert" if mode == "expert" else resolve_policy(t.name, policy)
     try:
         out = out or workspace.new_store_path(t.name, KIND[mode])
