@@ -131,7 +131,9 @@ class DiffusionConfig:
         image_shape: ``(H, W, 3)`` of the wrist-camera frames the policy sees with every
             observation frame; ``None`` (checkpoints without this key): no image, the low-dim
             policy.
-        image_channels: widths of the image CNN's 3x3 convolutions (stride 2 but the last).
+        image_channels: widths of the image CNN's 3x3 convolutions (stride 2 but the last);
+            the default is sized so 150 gear demos train in well under an hour on one core
+            (:class:`~crdagger.policies.nets.ImageEncoder` gives the measured cost).
         image_keypoints: spatial-softmax keypoints ``K`` (the CNN's output is ``2 K`` wide
             before its linear layer).
         image_feature_dim: features per frame concatenated with the low-dim frame.
@@ -164,7 +166,7 @@ class DiffusionConfig:
     force_window: int = 0
     force_stride: int = 4
     image_shape: tuple[int, int, int] | None = None
-    image_channels: tuple[int, ...] = (16, 32, 64, 64)
+    image_channels: tuple[int, ...] = (16, 32, 32, 32)
     image_keypoints: int = 32
     image_feature_dim: int = 64
     image_shift_px: int = 4
@@ -560,6 +562,8 @@ class DiffusionPolicy(nn.Module):
         p = c.image_shift_px
         if not shift or p == 0:
             return x
+        # A crop of the replicate-padded frames per sample (measured: ~10 ms a batch of 128 at
+        # 96 px, one thread; one advanced-indexing gather instead took ~60 ms).
         B, To, C, H, W = x.shape
         padded = F.pad(x.flatten(0, 1), (p, p, p, p), mode="replicate")
         padded = padded.view(B, To, C, H + 2 * p, W + 2 * p)

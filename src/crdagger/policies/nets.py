@@ -96,14 +96,16 @@ class ImageEncoder(nn.Module):
     (``channels``, each followed by GroupNorm and ReLU), stride 2 in every one but the last
     (96 px -> 12 x 12 maps with four layers), then :class:`SpatialSoftmax` and a linear layer.
     Sized for 2 CPU cores rather than a ResNet-18 (11 M parameters, ~1.8 GFLOP a 224 px frame):
-    the default is ~60 k parameters and ~12 M multiply-adds a 96 px frame (measured cost in
-    ``benchmarks/bench_image_policy.py``).
+    the default is 29 k parameters and 6.5 M multiply-adds a 96 px frame. Measured on this
+    machine (``benchmarks/bench_image_policy.py``, CPU time of one thread): a batch-1
+    embedding of two frames ~1.4 ms, training ~250 samples/s at batch 128 against ~770 for the
+    low-dim base (16-32-64-64 channels, 12 M multiply-adds: ~160-190 samples/s).
     """
 
     def __init__(
         self,
         image_hw: tuple[int, int],
-        channels: Sequence[int] = (16, 32, 64, 64),
+        channels: Sequence[int] = (16, 32, 32, 32),
         n_keypoints: int = 32,
         feature_dim: int = 64,
         n_groups: int = 8,
