@@ -97,3 +97,28 @@ def test_expert_demos_vary_like_a_human_but_all_succeed():
     assert len(a) != len(b) or np.abs(a - b).max() > 1e-3  # speed and path differ
     # ...but both end centred on the axis (the precision point is hit exactly).
     np.testing.assert_allclose(a[-1, :2], b[-1, :2], atol=1e-6)
+
+
+def test_the_controller_runs_with_the_tasks_own_gains(monkeypatch):
+    """``Task.admittance`` decides the gains an episode's controller gets (the belt's
+    25 N·m/rad): the same episode under a task with softer gains moves differently."""
+    import dataclasses
+
+    from crdagger.sim.tasks import get_task
+
+    task = get_task("belt-assembly")
+    k = task.admittance(RuntimeConfig().admittance).stiffness
+    assert list(k[3:]) == [25.0, 25.0, 25.0]
+    assert list(k[:3]) == list(RuntimeConfig().admittance.stiffness[:3])
+    gear = get_task("gear-insert")
+    case = gear.test_case(0)
+
+    def poses():
+        policy = gear.expert(case, np.random.default_rng(0))
+        rec = run_episode(gear, case, policy, seed=0, config=RuntimeConfig(duration_s=1.0))
+        return rec.streams["robot"]["pose_meas"][:, :3]
+
+    default = poses()
+    soft = lambda c: dataclasses.replace(c, stiffness=np.asarray(c.stiffness) * 0.25)  # noqa: E731
+    monkeypatch.setattr(type(gear), "admittance", lambda self, c: soft(c))
+    assert np.abs(poses() - default).max() > 1e-4

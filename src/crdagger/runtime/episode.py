@@ -314,7 +314,7 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
     stage_every = max(1, int(round(1.0 / (cfg.stage_rate_hz * dt))))
     settle_steps = int(round(task.config.settle_s / dt))
 
-    ctrl = AdmittanceController(cfg.admittance)
+    ctrl = AdmittanceController(task.admittance(cfg.admittance))
     T0 = robot.tcp_pose()
     ctrl.reset(T0)
     camera = None

@@ -35,6 +35,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from crdagger.control import AdmittanceConfig
 from crdagger.sim.camera import WristCameraConfig
 from crdagger.sim.robot import ServoConfig, SimRobot
 from crdagger.sim.scene import SceneSpec, build_model
@@ -331,6 +332,12 @@ class Task(ABC):
     @abstractmethod
     def update_history(self, physics: TaskPhysics, history: StageHistory) -> None:
         """Latch stage predicates from the current physics state (called at ~50 Hz)."""
+
+    def admittance(self, config: AdmittanceConfig) -> AdmittanceConfig:
+        """The controller gains this task's episodes run with: the runtime's ``config`` unless
+        the task has its own (the belt's 25 N·m/rad orientation stiffness, the authors'
+        value for that task)."""
+        return config
 
     @abstractmethod
     def final_stage_reached(self, physics: TaskPhysics) -> bool:

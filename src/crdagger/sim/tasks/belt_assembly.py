@@ -59,8 +59,8 @@ Scene and why (each choice made from the paper's description and physics, before
   grip. 4 N sat 0.8 N above a snag's pull, so a brush against a rim stripped the belt.
 - Orientation stiffness for this task: the authors' 25 N·m/rad (``ORIENTATION_STIFFNESS``).
   :meth:`BeltAssemblyTask.admittance` returns the runtime's gains with it on the three
-  rotational axes; the runtime does not call it yet (``run_episode`` builds its controller from
-  ``RuntimeConfig.admittance`` alone, 70 N·m/rad for every task). Measured both ways below.
+  rotational axes, and every episode's controller is built through it (``Task.admittance``;
+  the other tasks keep the runtime's 70 N·m/rad). Measured both ways below.
 
 Test cases (32): 4 board positions × 4 grasp locations × 2 rollouts (each rollout its own seed:
 perception bias, start pose). A grasp location is where on the loop the gripper holds the belt
@@ -80,7 +80,7 @@ The start on the board stays: the stages and the expert are built on it.)
 Expert and stand-in, measured (all 32 test cases, case ``i`` run as
 ``run_episode(task, case, task.expert(case, default_rng(i), source, use_force), seed=i)``):
 
-- Session 5, with this task's 25 N·m/rad (``RuntimeConfig(admittance=task.admittance(...))``):
+- Session 5, with this task's 25 N·m/rad (what every belt episode now runs with):
   privileged expert 31/32, position-only stand-in 32/32. The expert's failure (case 6) is
   ``not seated``: released and in both grooves (159°, 200°) but a strand still sliding at
   0.65 m/s when the episode ends, the failure the stand-in had at 70 N·m/rad below.
@@ -164,8 +164,7 @@ groove before the correction began). So the cue's height correction is not what 
 person does for a belt whose leading part is over the flange; at the task's 2.5 mm bias it
 corrects nothing (cases 0, 5, 6, 10).
 
-Not yet (issue 13): the runtime reading :meth:`BeltAssemblyTask.admittance`; a
-height-critical slot (the measured window is ±6 mm of estimate, above, and the plan change it
+Not yet (issue 13): a height-critical slot (the measured window is ±6 mm of estimate, above, and the plan change it
 needs is open); a cue for a belt whose leading part lies on the flange; items 3-5.
 """
 
@@ -704,7 +703,8 @@ class BeltAssemblyTask(Task):
     def admittance(self, config: AdmittanceConfig) -> AdmittanceConfig:
         """The runtime's admittance gains with this task's orientation stiffness
         (``ORIENTATION_STIFFNESS``, the authors' 25 N·m/rad for the belt) on the three rotational
-        axes; everything else as given. The runtime does not call this yet (module docstring)."""
+        axes; everything else as given (the runtime builds every episode's controller through
+        it)."""
         k = np.array(config.stiffness, dtype=float)
         k[3:] = ORIENTATION_STIFFNESS
         return dataclasses.replace(config, stiffness=k)
