@@ -30,7 +30,19 @@ wrench               observation.wrench            (T, 6)       contact wrench [
 wrench_wrist         observation.wrench_wrist      (T, 6)       wrist F/T sensor [N, N·m]
 correction           intervention                  (T,)         button held (int8 | bool)
 obs                  observation.environment_state (T, D)       policy obs (every episode has)
+camera_0             observation.images.wrist      (T, H, W, 3) wrist-camera RGB, uint8
 ===================  ============================  ===========  ==============================
+
+``camera_0`` is there when every exported episode recorded the wrist camera (``crdagger
+collect --obs image``): the frame at or before each step (sample-and-hold; at the default
+10 Hz, the camera's own rate, one frame a step). Diffusion Policy's real-world image datasets
+read it under that name (``shape_meta.obs.camera_0: {shape: [3, H, W], type: rgb}``; its
+``real_data_to_replay_buffer`` writes ``camera_<i>`` the same way: uint8, channels last, one
+frame per chunk; the dataset moves the channels first and divides by 255). In the LeRobot
+export it is an ``image`` feature: one PNG per frame inside the data parquet (the struct
+``{bytes, path}`` that ``datasets.Image`` decodes), not a video: LeRobot v3 stores cameras as
+MP4 by default, and no video encoder is a dependency here. Its statistics are per channel in
+``[0, 1]`` with shape ``(3, 1, 1)``, as LeRobot computes them for cameras.
 
 LeRobot adds ``correction_source`` (per frame: who corrected, ``none`` outside corrections) and
 its own ``frame_index``, ``episode_index``, ``index``, ``task_index``. ``include=("labels",)``
@@ -182,6 +194,7 @@ class _Plan:
     human_wrench: bool
     residual: bool
     notes: list[str]
+    image: bool = False
 
 
 def _plan(store: Any, cfg: ExportConfig) -> _Plan:
@@ -214,6 +227,7 @@ def _plan(store: Any, cfg: ExportConfig) -> _Plan:
         human_wrench=every("human_wrench", "human_wrench", labels),
         residual=every("residual", "residual_action", labels),
         notes=notes,
+        image=every("image", "camera_0"),
     )
 
 
@@ -239,6 +253,9 @@ def episode_steps(store: Any, i: int, cfg: ExportConfig, plan: _Plan) -> dict[st
     if plan.obs:
         obs = store.read(i, "obs")
         steps["obs"] = obs["obs"][_hold(obs["t"], grid)]
+    if plan.image:
+        im = store.read(i, "image")
+        steps["camera_0"] = im["rgb"][_hold(im["t"], grid)]
     if plan.labels:
         lab = store.read(i, "labels")
         rows = np.arange(len(lab["t"]))
@@ -344,11 +361,14 @@ def export_diffusion_policy(
         for i in plan.episodes:
             for key, x in episode_steps(store, i, cfg, plan).items():
                 if key not in arrays:
+                    # Camera frames one per chunk, as Diffusion Policy writes them: a sampler
+                    # reads a few frames of a window, not a thousand.
+                    rows = 1 if key == "camera_0" else _CHUNK_ROWS
                     arrays[key] = data.create_array(
                         key,
                         shape=(0, *x.shape[1:]),
                         dtype=x.dtype,
-                        chunks=(_CHUNK_ROWS, *x.shape[1:]),
+                        chunks=(rows, *x.shape[1:]),
                     )
                 arrays[key].append(x, axis=0)
             ends.append(arrays["timestamp"].shape[0])
@@ -372,6 +392,7 @@ _LEROBOT_NAMES = {
     "wrench_wrist": "observation.wrench_wrist",
     "correction": "intervention",
     "obs": "observation.environment_state",
+    "camera_0": "observation.images.wrist",
 }
 _AXES = {
     "pose7": ["x", "y", "z", "qw", "qx", "qy", "qz"],
@@ -421,6 +442,46 @@ def _stats(x: np.ndarray) -> dict[str, list[Any]]:
     return {k: np.atleast_1d(v).tolist() for k, v in stats.items()}
 
 
+def _png_frames(frames: np.ndarray) -> np.ndarray:
+    """``(n, H, W, 3)`` uint8 -> ``(n,)`` object array of PNG bytes (lossless)."""
+    import io
+
+    from PIL import Image  # matplotlib's dependency
+
+    out = np.empty(len(frames), dtype=object)
+    for k, f in enumerate(frames):
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        out[k] = buf.getvalue()
+    return out
+
+
+def _channel_histogram(frames: np.ndarray) -> np.ndarray:
+    """``(3, 256)`` pixel counts per channel: exact statistics summed over episodes."""
+    return np.stack([np.bincount(frames[..., c].ravel(), minlength=256) for c in range(3)])
+
+
+def _image_stats(hist: np.ndarray, n_frames: int) -> dict[str, list[Any]]:
+    """LeRobot's camera statistics from channel histograms: values in ``[0, 1]``, per channel,
+    shape ``(3, 1, 1)``; quantiles are the lowest value whose cumulative share reaches q."""
+    v = np.arange(256) / 255.0
+    total = hist.sum(axis=1)
+    mean = hist @ v / total
+    std = np.sqrt(np.maximum(hist @ v**2 / total - mean**2, 0.0))
+    cdf = np.cumsum(hist, axis=1) / total[:, None]
+    stats = {
+        "min": v[(hist > 0).argmax(axis=1)],
+        "max": v[255 - (hist[:, ::-1] > 0).argmax(axis=1)],
+        "mean": mean,
+        "std": std,
+    }
+    for q in _STATS_QUANTILES:
+        stats[f"q{round(q * 100):02d}"] = v[(cdf >= q - 1e-12).argmax(axis=1)]
+    out = {k: x.reshape(3, 1, 1).tolist() for k, x in stats.items()}
+    out["count"] = [int(n_frames)]
+    return out
+
+
 def _feature(name: str, x: np.ndarray, key: str, pose_repr: str) -> dict[str, Any]:
     shape = list(x.shape[1:]) or [1]
     names = _lerobot_names(key, shape[0], pose_repr) if x.ndim == 2 else None
@@ -438,6 +499,11 @@ def _arrow(x: np.ndarray) -> Any:
 
     if x.dtype.kind == "U":
         return pa.array(x.tolist(), type=pa.string())
+    if x.dtype == object:  # PNG frames: the struct datasets.Image stores
+        return pa.StructArray.from_arrays(
+            [pa.array(x.tolist(), type=pa.binary()), pa.nulls(len(x), type=pa.string())],
+            names=["bytes", "path"],
+        )
     arr = pa.array(x.reshape(-1))
     for d in reversed(x.shape[1:]):
         arr = pa.FixedSizeListArray.from_arrays(arr, d)
@@ -462,8 +528,9 @@ def export_lerobot(
     ``meta/episodes/chunk_index``, ``meta/episodes/file_index``, ``stats/<feature>/<stat>``, and
     ours: ``success``, ``correction_mode``, ``correction_source``, ``stage_results`` (JSON),
     ``fault`` ("" if none), ``source_episode`` (its index in the store). Floats are float32,
-    ``intervention`` bool, other integers int64. The store schema has no image streams, so
-    there are no videos.
+    ``intervention`` bool, other integers int64. Wrist-camera frames, where every episode has
+    them, are the ``image`` feature ``observation.images.wrist`` (PNG bytes per frame in the
+    data parquet; no videos: see the module doc).
     """
     import pandas as pd
     import pyarrow as pa
@@ -485,6 +552,8 @@ def export_lerobot(
     features: dict[str, dict[str, Any]] = {}
     frames: list[dict[str, np.ndarray]] = []  # per episode: feature -> (n, *shape)
     episodes: list[dict[str, Any]] = []
+    camera = _LEROBOT_NAMES["camera_0"]
+    camera_hist = np.zeros((3, 256), dtype=np.int64)
     start = 0
     for ep_index, i in enumerate(plan.episodes):
         meta = store.meta(i)
@@ -492,6 +561,21 @@ def export_lerobot(
         n = len(steps.pop("timestamp"))  # LeRobot's timestamps are exactly frame_index / fps
         source = correction_source(meta)
         cols: dict[str, np.ndarray] = {}
+        image_stats = {}
+        if "camera_0" in steps:
+            rgb = steps.pop("camera_0")
+            hist = _channel_histogram(rgb)
+            camera_hist += hist
+            image_stats[camera] = _image_stats(hist, n)
+            cols[camera] = _png_frames(rgb)
+            features.setdefault(
+                camera,
+                {
+                    "dtype": "image",
+                    "shape": list(rgb.shape[1:]),
+                    "names": ["height", "width", "channels"],
+                },
+            )
         for key, x in steps.items():
             name = _LEROBOT_NAMES.get(key, key)
             kind = (
@@ -517,7 +601,10 @@ def export_lerobot(
         ):
             features.setdefault(name, _feature(name, cols[name], name, cfg.pose_repr))
         frames.append(cols)
-        stats = {k: _stats(x) for k, x in cols.items() if features[k]["dtype"] != "string"}
+        stats = {
+            k: _stats(x) for k, x in cols.items() if features[k]["dtype"] not in ("string", "image")
+        }
+        stats |= image_stats
         episodes.append(
             {
                 "episode_index": ep_index,
@@ -542,7 +629,7 @@ def export_lerobot(
         files: list[list[dict[str, np.ndarray]]] = [[]]
         size = 0.0
         for ep, cols in zip(episodes, frames, strict=True):
-            mb = sum(x.nbytes for x in cols.values()) / 2**20
+            mb = sum(_nbytes(x) for x in cols.values()) / 2**20
             if files[-1] and size + mb > _DATA_FILE_MB:
                 files.append([])
                 size = 0.0
@@ -567,8 +654,10 @@ def export_lerobot(
         stats = {
             n: _stats(np.concatenate([c[n] for c in frames]))
             for n, ft in features.items()
-            if ft["dtype"] != "string"
+            if ft["dtype"] not in ("string", "image")
         }
+        if camera in features:
+            stats[camera] = _image_stats(camera_hist, start)
         (meta_dir / "stats.json").write_text(json.dumps(stats, indent=2))
         info = {
             "codebase_version": LEROBOT_VERSION,
@@ -591,6 +680,10 @@ def export_lerobot(
     _write_atomically(out, write)
     report.keys = {k: [start, *ft["shape"]] for k, ft in features.items()}
     return report
+
+
+def _nbytes(x: np.ndarray) -> int:
+    return sum(len(b) for b in x) if x.dtype == object else x.nbytes
 
 
 FORMATS: dict[str, Callable[..., ExportReport]] = {
