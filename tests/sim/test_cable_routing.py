@@ -15,6 +15,7 @@ from crdagger.sim.tasks.cable_routing import (
     CLIP_MOUTH,
     FIXED_ENDS,
     NOMINAL_EI,
+    SLOT_DEPTH,
     SLOT_GAP,
     TEST_CABLES,
     TRAIN_EI_RANGE,
@@ -189,6 +190,38 @@ def test_span_at_clip_reads_the_spans_crossing(task):
     assert task.span_at_clip(ph, 0) is not None and task.span_at_clip(ph, 1) is None
 
 
+def test_the_cue_raises_or_lowers_the_hand_by_the_spans_height_error_at_the_next_clip(task):
+    from crdagger.human.cues import CableCue, cue_for
+
+    case = task.test_case(0)
+    cue = cue_for(task)
+    assert isinstance(cue, CableCue)
+    for dz in (0.006, -0.006, 0.001):
+        pts = None
+
+        def points(p, dz=dz):
+            nonlocal pts
+            pts = _line(task, p, dz=dz)
+            return pts
+
+        ph = _state(task, case, points)
+        ph.robot.reset(_script.pose(pts[20]))  # 5 cm past clip 1: its sweep zone
+        mujoco.mj_forward(ph.model, ph.data)
+        cue.reset(ph)
+        T = ph.robot.tcp_pose()
+        intent = cue(0.0, ph, T)
+        if abs(dz) < 0.0025:
+            assert intent is None  # inside the slot's band: nothing to correct
+            continue
+        assert intent is not None and not intent.fixed
+        assert intent.T_target[2, 3] == pytest.approx(T[2, 3] - dz, abs=1e-9)
+        np.testing.assert_allclose(intent.T_target[:2, 3], T[:2, 3])  # in the plane: the policy's
+        # Once the cable is in clip 1 the correction is done.
+        task.set_cable_points(ph, _line(task, ph, bump=lambda x: 0.01 * (x > 0.13)))
+        mujoco.mj_forward(ph.model, ph.data)
+        assert task.in_clip(ph, 0) and cue(0.1, ph, T).fixed
+
+
 def _clip1(task, case, offset_m):
     """The stand-in (planned on the demo cables' hand height) on ``case`` until clip 1's sweep
     has ended, its hand ``offset_m`` above that height."""
@@ -200,19 +233,41 @@ def _clip1(task, case, offset_m):
 
 @pytest.mark.slow
 def test_too_high_misses_the_clip_too_low_is_stuck_on_it(task):
-    """The clip geometry makes both failures physical: with the hand 9 mm too high the span
-    passes over clip 1's upper jaw; 9 mm too low it is stopped by the lower jaw, on the mouth
-    side, pressing the fingers back; at the demo cables' height it goes in."""
+    """The clip geometry makes both failures physical (the demo median cable at clip 1; the
+    module docstring has the measured tolerance): with the hand 8 mm too high the span passes
+    over the clip's upper jaw and ends beyond its back wall; 8 mm too low it is stopped by the
+    lower jaw, below the slot on the mouth's side; at the demo cables' height it goes in."""
     base = task.sample_training_case(np.random.default_rng(0))
     case = dataclasses.replace(base, ei_nm2=NOMINAL_EI, fixed_end_xyz=FIXED_ENDS[0])
     rec, ph = _clip1(task, case, 0.0)
     assert rec.stage_results["clip1_routed"] and not task.tunnelled(ph)
-    rec, ph = _clip1(task, case, 0.009)
-    y, z = task.span_at_clip(ph, 0)
-    assert not rec.stage_results["clip1_routed"] and z > SLOT_GAP / 2 and not task.tunnelled(ph)
-    rec, ph = _clip1(task, case, -0.009)
+    rec, ph = _clip1(task, case, 0.008)
     y, z = task.span_at_clip(ph, 0)
     assert not rec.stage_results["clip1_routed"] and not task.tunnelled(ph)
-    assert z < -SLOT_GAP / 2 and y > 0.0  # below the slot, still on the mouth's side
-    for r in (rec,):
-        assert r.meta["health"]["finite"] and not r.meta["health"]["warnings"]
+    assert y < -SLOT_DEPTH / 2  # swept past the back wall: over the clip
+    rec, ph = _clip1(task, case, -0.008)
+    y, z = task.span_at_clip(ph, 0)
+    assert not rec.stage_results["clip1_routed"] and not task.tunnelled(ph)
+    assert z < -SLOT_GAP / 2 and y > SLOT_DEPTH / 2  # below the slot, held at its mouth
+    assert rec.meta["health"]["finite"] and not rec.meta["health"]["warnings"]
+
+
+@pytest.mark.slow
+def test_a_stiff_unseen_cable_defeats_the_stand_in_and_the_cue_fixes_it(task):
+    """Case 16 (the stiffest test cable): the position-only stand-in holds the demos' hand
+    height and misses clip 1; the simulated human raising/lowering the cable at each clip
+    (delta mode) gets it through all three."""
+    from crdagger.human.corrector import SimulatedHuman
+    from crdagger.human.cues import cue_for
+
+    case = task.test_case(16)
+    alone = run_episode(
+        task, case, task.expert(case, np.random.default_rng(16), "observed", False), seed=16
+    )
+    assert not alone.stage_results["clip1_routed"]
+    cue = cue_for(task)
+    human = SimulatedHuman(cue, cue.human, mode="delta", seed=16)
+    pol = task.expert(case, np.random.default_rng(16), "observed", False)
+    rec = run_episode(task, case, pol, seed=16, human=human, mode="delta")
+    assert rec.success and len(rec.meta["corrections"]) >= 1
+    assert rec.meta["health"]["max_penetration_m"] < CABLE_RADIUS / 2

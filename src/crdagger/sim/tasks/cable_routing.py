@@ -20,7 +20,8 @@ policy ran; MEASURED facts are marked):
   mouth above the upper lip's centre is deflected up over the thin upper jaw and *misses* the
   clip; one below the lower lip's centre is deflected down against the lower jaw's face and
   *gets stuck* there (the jaw reaches down to the post, so it cannot pass under). Between the
-  lips' centres (±4.25 mm about the slot's centre) it is funnelled in.
+  lips' centres (±4.25 mm about the slot's centre) it is funnelled in (measured on the swept
+  span, below: the band sits a few mm lower).
 - Cable: ``flexcomp dim=1`` (MuJoCo 4.0), 50 cm, 4 mm thick, 0.03 kg/m (a USB cable), 53
   vertices, nearly inextensible (``<edge equality="true">``, solref 2 ms). The fixed end is
   two ``<pin>``-ned vertices at the clamp, compiled straight along +x: the rest shape is a
@@ -34,8 +35,8 @@ policy ran; MEASURED facts are marked):
   two-vertex cable laid across a thin box falls through it between the vertices). So the
   cable is a chain of 4 mm spheres 9.6 mm apart, and everything it must not pass is longer
   than that along the cable: the clips (16 mm) and the groove (18 mm) always hold at least one
-  vertex, the jaws and back wall are long walls. With 36 vertices (12 mm) the cable slipped
-  out of a 10 mm groove.
+  vertex, the jaws and back wall are long walls. (More vertices cost speed: raw ``mj_step``
+  fell from ~2.1 k to ~1.0 k steps/s going from 36 to 57 vertices on the loaded machine.)
 - Integrator ``discrete`` (flex elasticity refuses implicit/implicitfast), dt 1 ms, two
   physics steps per 2 ms control tick; the cable's contacts and everything it touches use
   solref 2 ms, solimp "0.999 0.9999 0.001" (``CABLE_CONTACT``; DESIGN.md §8: did not tunnel).
@@ -48,8 +49,8 @@ policy ran; MEASURED facts are marked):
   left diagonal gaps a pulled cable squeezed out of.) Its axis follows the span (the expert
   yaws the hand along it) and is pitched 35° down toward the loose end, so the cable beyond
   the fingers leaves downward, hangs below the hand and does not reach the next clip. The
-  pitch makes the span leave the fingers rising: the hand holds the cable ~5-17 mm below the
-  slot's height (measured lifts below).
+  pitch makes the span leave the fingers rising: the expert holds the hand from 18 mm below
+  to (the softest cable) 18 mm above the slot's height (measured lifts below).
 - Why stiffness decides the cable's height at a clip: the hand sweeps 5.5 cm past clip k, so
   clip k sits at two thirds of the 16.5 cm span from clip k-1; the span sags under its weight
   by ~w x²(L-x)² / (24 E I) there (clamped at both ends: 7.6 mm for the demo median), and the
@@ -58,16 +59,17 @@ policy ran; MEASURED facts are marked):
   three clips: demo cables (E·I 4-9 × 10⁻⁵ N·m²) -4.6 to -10 mm; the test cables (20 cases):
   E·I 2e-5 (white) -3.5 to +18 mm, 3e-5 (red) -0.5 to -5.6, 1.2e-4 (blue) -10 to -14,
   1.8e-4 (yellow) -13 to -16, 3e-4 (green) -15 to -18. A policy that holds the demos' height
-  puts a stiff test cable 6-10 mm too high (over the upper lip: missed) and the softest up to
-  ~8-25 mm too low (stuck), beyond the ±4.25 mm the lips funnel.
+  (-8 mm) puts the stiff test cables 2-10 mm too high (over the upper jaw: missed) and the
+  soft ones 2-26 mm too low (stuck); measured at clip 1 (below), hand offsets of -5 and 0 mm
+  route the cable, +5 and -8 mm do not.
 
 Test cases (20, the paper's): 5 test cables × 4 fixed-end locations (``TEST_CABLES`` ×
 ``FIXED_ENDS``; each case its own seed: perception bias, expert speed). Test cables are softer
 (E·I × 1/3, 1/2) or stiffer (× 2, 3, 5) than the demo median and outside the demo range
 (× 1/1.5 .. 1.5), and coloured (white, red, blue, yellow, green) where the demo cables are
 black or dark grey: the colour is in the case (``rgba``) and in the scene, so the wrist camera
-(``--obs image``) sees it. The fixed ends differ in distance to clip 1 (2-6 cm before the
-rail's start at x = 0) and in height (-3..+6 mm). Training cases: a demo cable (log-uniform
+(``--obs image``) sees it. The fixed ends differ in distance to clip 1 (12-16 cm) and in height
+(-3..+6 mm about the slots). Training cases: a demo cable (log-uniform
 E·I in the demo range, black or grey) at a fixed end drawn from the same box.
 
 Observation (``obs_fields``, 21 floats): ``tool_pose9`` (9; 0.1 mm / 1 mrad noise),
@@ -87,15 +89,41 @@ Expert and stand-in (:class:`CableExpert`), measured (all 20 test cases, case ``
 - Privileged expert 19/20 (95%). Its failure (case 2: the softest cable, the farthest fixed
   end) routes clips 1 and 2 and misses clip 3: the height servo hit +18 mm and the cable still
   hung below the slot.
-- Position-only stand-in: being measured.
+- Position-only stand-in (``source="observed"``, ``use_force=False``: the clip estimates and
+  the demos' hand height ``NOMINAL_LIFT_M``) 4/20 (20%): white (softest) 0/4, red 3/4, blue
+  1/4, yellow 0/4, green 0/4. The stiff cables mostly fail at clip 1 (9 of 12 never route
+  it), the soft ones mostly at clips 2-3 — by the expert's lifts (above) the stiff ones
+  arrive 5-9 mm too high (missed), the soft ones too low (stuck); the mode per case was not
+  classified. MEASURED tolerance (the demo median cable at clip 1, the
+  stand-in's hand forced off by a fixed amount, ``height_offset_m``; 3.6 s runs): -5 and
+  0 mm route it; +5, +8, +12 mm miss it (the span passes over the upper jaw and ends 16 mm
+  beyond the back wall, sagging behind the clip); -8 and -12 mm get stuck (the span stops at
+  the lower lip, 6.6 mm out on the mouth's side, 13-15 mm below the slot's centre). The band
+  is not symmetric: the span sags a few mm more while it is swept.
+- Force does NOT tell the failure here. MEASURED in the same runs: the largest lateral contact
+  force at the wrist during the sweep is 0.14-0.18 N whether the cable goes in, passes over
+  or is stuck — the stuck cable just slides through the low-friction groove as the hand goes
+  on, so the clip's reaction never reaches the fingers. A force-aware policy has nothing to
+  read at the clips; what tells a person is seeing the cable at the clip (the cue below
+  reads the cable's height there). Whether a higher groove friction (a pinching grasp) would
+  make the stuck cable felt, without stopping it sliding, is open.
 
-Speed: being measured.
+Speed (this machine, 2 cores shared with other jobs, load 5-7; MuJoCo 4.0.1, 53 vertices,
+nv 216): raw ``mj_step`` ~3.6 k steps/s on the settled start state (1.0-1.4 k under load 6-10);
+a whole expert episode (8.7-9.5 s simulated, ~18 k physics steps) 6.5-7.3 s wall on a
+quieter machine (~1.3 k physics steps/s inside the 500 Hz loop, 1.3x real time) and 14-75 s
+when two episodes ran beside other jobs at load ~10 (the 20 test cases on 2 worker
+processes: 516 s for the expert). ``crdagger collect --mode expert --task
+cable-routing --episodes 4``: 4/4, 33 s for the 4 episodes (49 s with start-up).
 
 The simulated human's cue (:class:`crdagger.human.cues.CableCue`): raises or lowers the hand
-when the span meets the next clip more than 2.5 mm off the slot's centre. Its effect: being measured.
+when the span meets the next clip more than 2.5 mm off the slot's centre. MEASURED (delta mode, the
+stand-in's failures 0, 2, 6, 9, 12, 16): 5 of 6 then succeed, each with three corrections
+(one per clip, ~1-1.7 s each); case 2 (the softest cable, the farthest fixed end, the expert's
+own failure) still misses clip 3.
 
-Not yet (issue 14 item 1): the base policy (200 demos), the cue's effect on the stand-in, the
-studies; the per-task orientation stiffness in the runtime.
+Not yet (issue 14 item 1): the base policy on 200 demos and the studies; a reason for force
+to matter at the clips (above); the expert's case 2.
 """
 
 from __future__ import annotations
@@ -326,8 +354,9 @@ class CableRoutingTask(Task):
         "differently, and nothing observed gives their stiffness. A policy that holds the hand where "
         "the demos did brings a stiff cable over the clip's thin upper jaw (too high: the clip is "
         "missed) and a soft one against its lower jaw (too low: stuck on it). A stuck cable pushes "
-        "the fingers back across the rail, which the wrist senses; a person (or a force-aware policy) "
-        "raises or lowers the cable at the clip until it goes in."
+        "the fingers by no more than ~0.2 N (measured: the cable slides on through the groove), so "
+        "force does not tell the failure; seeing the cable at the clip does, and a person raises or "
+        "lowers it there until it goes in."
     )
     obs_fields: ClassVar[tuple[tuple[str, int], ...]] = (
         ("tool_pose9", 9),
@@ -345,10 +374,10 @@ class CableRoutingTask(Task):
     gear's residual epochs. 200 demos fit: ~9 s simulated each, collected at ~1-3 s wall per
     simulated second on this machine (module docstring, "Speed"), i.e. ~1 h on 2 workers."""
     camera: ClassVar[dict[str, Any]] = {
-        "lookat": (0.14, 0.0, 0.07),
-        "distance": 0.45,
-        "azimuth": 110.0,
-        "elevation": -45.0,
+        "lookat": (0.15, 0.0, 0.41),
+        "distance": 0.5,
+        "azimuth": 115.0,
+        "elevation": -35.0,
     }
 
     def __init__(
@@ -658,9 +687,11 @@ class CableRoutingTask(Task):
         return CableExpert(self, rng, source=source, use_force=use_force)
 
 
-NOMINAL_LIFT_M = (-0.0075, -0.0079, -0.0079)
-"""Hand height over the slot centre at each clip's sweep that puts the demo cables' median
-(``NOMINAL_EI``) into the slot (measured with the privileged expert)."""
+NOMINAL_LIFT_M = (-0.0076, -0.0086, -0.0084)
+"""Hand height over the slot centre [m] at each clip's sweep for the demo cables: the mean of
+where the privileged expert ended up on 6 training cases (``sample_training_case`` with
+``default_rng(1000 + i)``, i < 6; per case -5.0..-10.4 mm): what a position-only policy
+trained on those demos reproduces."""
 
 
 MAX_LIFT_M = 0.03
