@@ -1,13 +1,16 @@
 """Evaluation rollouts per second: episodes in lockstep with batched networks vs one at a time.
 
-    python benchmarks/bench_rollouts.py [--envs 16] [--seconds 3]
+    python benchmarks/bench_rollouts.py [--task gear-insert] [--envs 16] [--seconds 3]
 
-Runs the same ``--envs`` gear-insert rollouts of a paper-size diffusion base (untrained: the
+Runs the same ``--envs`` rollouts of the task under a paper-size diffusion base (untrained: the
 cost of a network does not depend on its weights), alone and under a compliant residual, first
 one after another (batch 1, what evaluation did before lockstep) and then all in one lockstep
 batch, in this one process with one torch thread. Prints rollouts/s of each and the speed-up
 as a ratio to the 4x goal of issue 18 (at 16 environments). Worker processes multiply both
-by the cores on top (``crdagger evaluate --workers``).
+by the cores on top (``crdagger evaluate --workers``). Lockstep batches the networks only:
+each episode's physics and controller still cost what they cost alone, so the speed-up is
+bounded by the share of a rollout that is inference, which a task with many contacts (the
+meshing gear's teeth) makes smaller.
 """
 
 from __future__ import annotations
@@ -66,11 +69,12 @@ def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> fl
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="gear-insert")
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per rollout")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    task = get_task("gear-insert")
+    task = get_task(args.task)
     base, res = models(task)
     out = {}
     for label, r in (("base", None), ("base+residual", res)):
@@ -78,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
         batched = rollouts_per_s(task, base, r, args.envs, args.envs, args.seconds)
         out[label] = {"single_per_s": single, "batched_per_s": batched, "speedup": batched / single}
         print(
-            f"{label}: {single:.2f} rollouts/s one at a time, {batched:.2f} in lockstep of "
+            f"{task.name}, {label}: {single:.2f} rollouts/s one at a time, {batched:.2f} in lockstep of "
             f"{args.envs} ({args.seconds:g} s each): {batched / single:.2f}x = "
             f"{batched / single / GOAL:.2f} x the {GOAL:g}x goal"
         )

@@ -4,7 +4,7 @@
 
 - the closed simulated step's throughput vs raw ``mj_step`` (goal >= 0.5; bench_control.py);
 - evaluation rollouts per second, 16 episodes in lockstep vs one at a time (goal >= 4x;
-  bench_rollouts.py);
+  bench_rollouts.py), on the gear and the book;
 - the compliant residual's batch-1 step vs its 20 ms budget, one thread (bench_policies.py).
 """
 
@@ -18,20 +18,20 @@ import bench_control
 import bench_policies
 import bench_rollouts
 
+TASKS = ("gear-insert", "book-flip")
+
 
 def main() -> dict:
     quiet = io.StringIO()
     with contextlib.redirect_stdout(quiet):
         control = bench_control.main()
-        rollouts = bench_rollouts.main(["--envs", "16"])
+        rollouts = {t: bench_rollouts.main(["--task", t, "--envs", "16"]) for t in TASKS}
         policies = bench_policies.main(["--threads", "1"])
     res = policies["residual"]["mlp"]
     out = {
         "closed_vs_raw_mj_step": control["closed_throughput_ratio_to_raw_mj_step"],
         "closed_vs_raw_ratio_to_goal": control["closed_vs_raw_ratio_to_50pct_target"],
-        "rollouts_speedup_base": rollouts["base"]["speedup"],
-        "rollouts_speedup_base_residual": rollouts["base+residual"]["speedup"],
-        "rollouts_speedup_ratio_to_goal": rollouts["base+residual"]["speedup"] / 4.0,
+        "rollouts": {t: {k: r[k]["speedup"] for k in r} for t, r in rollouts.items()},
         "residual_step_ms": res["step_batch1_s"] * 1e3,
         "residual_step_ratio_to_budget": res["step_ratio_to_budget_20ms"],
     }
@@ -39,11 +39,12 @@ def main() -> dict:
         f"closed step: {out['closed_vs_raw_mj_step']:.2f} of raw mj_step throughput = "
         f"{out['closed_vs_raw_ratio_to_goal']:.2f} x the 0.5 goal"
     )
-    print(
-        f"evaluation rollouts, lockstep of 16 vs one at a time: base {out['rollouts_speedup_base']:.2f}x, "
-        f"base + residual {out['rollouts_speedup_base_residual']:.2f}x = "
-        f"{out['rollouts_speedup_ratio_to_goal']:.2f} x the 4x goal"
-    )
+    for t, r in out["rollouts"].items():
+        print(
+            f"{t} evaluation rollouts, lockstep of 16 vs one at a time: base {r['base']:.2f}x, "
+            f"base + residual {r['base+residual']:.2f}x = {r['base+residual'] / 4:.2f} x the "
+            "4x goal"
+        )
     print(
         f"residual batch-1 step (mlp head, 1 thread): {out['residual_step_ms']:.2f} ms = "
         f"{out['residual_step_ratio_to_budget']:.3f} x the 20 ms budget"
