@@ -240,6 +240,10 @@ class CableCue:
     """
 
     human = HumanConfig(max_force_n=10.0)
+    LOOK_PERIOD_S = 0.02
+    """How often the human re-reads the cable [s] (50 Hz; the ticks between reuse the last
+    look with the current hand pose: finding the next clip and the span's crossing costs
+    ~0.1 ms, too much for every 2 ms tick, and a person does not see faster)."""
 
     def __init__(self, task):
         from crdagger.sim.tasks import cable_routing as cr
@@ -249,19 +253,36 @@ class CableCue:
 
     def reset(self, physics) -> None:
         self._correcting = False
+        self._clip = -1
+        self._next_look = -math.inf
+        self._seen: float | bool | None = None
 
     def __call__(self, t_s: float, physics, T_ref: np.ndarray) -> Intent | None:
+        if t_s >= self._next_look:
+            self._next_look = t_s + self.LOOK_PERIOD_S
+            self._seen = self._look(physics)
+        if self._seen is None:
+            return None
+        if self._seen is True:
+            return Intent(fixed=True, reason="cable-off-slot")
+        T = physics.robot.tcp_pose()
+        target = T.copy()
+        target[2, 3] = T[2, 3] - self._seen
+        target[:3, :3] = T_ref[:3, :3]
+        return Intent(T_target=target, reason="cable-off-slot")
+
+    def _look(self, physics) -> float | bool | None:
+        """The span's height error at the next clip [m] to correct, True once the clip being
+        corrected holds the cable, None when there is nothing to do."""
         cr, task = self._cr, self.task
         p = task.cable_points(physics)
         k = next((j for j in range(3) if not task.in_clip(physics, j, p)), None)
-        if k is None:
-            self._correcting = False
-            return None
         if self._correcting and k != self._clip:
             self._correcting = False
-            return Intent(fixed=True, reason="cable-off-slot")
-        T = physics.robot.tcp_pose()
-        ahead = float(T[0, 3] - task.slot_centre(physics, k)[0])
+            return True
+        if k is None:
+            return None
+        ahead = float(physics.robot.tcp_pose()[0, 3] - task.slot_centre(physics, k)[0])
         q = task.span_at_clip(physics, k, p)
         if not (0.015 <= ahead <= 0.10) or q is None or q[0] < -cr.SLOT_DEPTH / 2:
             self._correcting = False
@@ -269,10 +290,7 @@ class CableCue:
         if not self._correcting and abs(q[1]) <= 0.0025:
             return None
         self._correcting, self._clip = True, k
-        target = T.copy()
-        target[2, 3] = T[2, 3] - q[1]
-        target[:3, :3] = T_ref[:3, :3]
-        return Intent(T_target=target, reason="cable-off-slot")
+        return float(q[1])
 
 
 CUES = {
