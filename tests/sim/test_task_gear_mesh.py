@@ -286,6 +286,14 @@ def test_an_old_gear_store_reads_as_the_un_meshed_variant(tmp_path):
     _strip_revision(tmp_path / "old.zarr" / "zarr.json", ["attributes"])
     s = EpisodeStore.open(tmp_path / "old.zarr")
     assert s.task == "gear-insert-nomesh" and s.meta(s.episode_ids[0]).task == "gear-insert-nomesh"
+    # Training the meshing gear on it is refused, naming the variant it holds.
+    r = CliRunner().invoke(
+        app,
+        ["train", "--method", "base", "--task", "gear-insert", "--data", str(tmp_path / "old.zarr")]
+        + ["--max-steps", "2", "--out", str(tmp_path / "m"), "--no-track"],
+    )
+    assert r.exit_code == 2, r.output
+    assert "gear-insert-nomesh" in " ".join(plain(r.output).split())
     # A store written now says which variant it holds.
     assert EpisodeStore.create(tmp_path / "new.zarr", task="gear-insert").task == "gear-insert"
     assert EpisodeStore.create(tmp_path / "n2.zarr", task="gear-insert-nomesh").task == (

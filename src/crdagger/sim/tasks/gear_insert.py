@@ -1,5 +1,7 @@
-"""gear-insert-nomesh (``gear-insert`` before meshing, issue 14): put a gear held by the tool onto a metal axis on a board (paper §5.1, the NIST
-board gear; board elevated 3 cm at test; 20 rollouts over 5 base locations).
+"""gear-insert-nomesh (``gear-insert`` before meshing, issue 14): put a gear held by the tool
+onto a metal axis on a board (paper §5.1, the NIST board gear; board elevated 3 cm at test; 20
+rollouts over 5 base locations). The neighbouring gear is drawn only: ``gear-insert``
+(:mod:`crdagger.sim.tasks.gear_mesh`) adds the teeth and the mating.
 
 Geometry and why (DESIGN.md §8 prototype numbers, measured on this machine):
 

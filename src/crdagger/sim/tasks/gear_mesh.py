@@ -41,12 +41,28 @@ Geometry and why:
 
 Why position-only fails here as well: nothing observed gives the tooth phase (a camera at the
 board's scale does not resolve a 0.1 mm offset of a 3 mm tooth pitch), and the initial phase
-varies per case over a whole pitch. A policy that lands with the right position still lands
-the teeth on the neighbour's tops 4 times out of 5 (window 0.4 mm of a 3.14 mm pitch, plus the
-bore's play) and presses there; it must turn about the tool z axis under a light press until
-the teeth drop into the gaps — which is what the expert does (knowing the phase) and what the
-simulated human does (rotating the handle). The chamfer's torque points toward the nearest gap
-once the teeth are within 0.2 mm of it.
+varies per case over a whole pitch. A policy that gets the bore onto the axis still lands its
+teeth on the neighbour's tops about 7 times in 8 (a 0.4 mm window of a 3.14 mm pitch; the
+bore's 0.3 mm sideways play shifts it at random) and presses there; it must turn about the
+tool z axis under a light press until the teeth drop into the gaps — which is what the expert
+does (knowing the phase) and what the simulated human does (twisting the handle:
+:class:`crdagger.human.cues.GearCue`). The chamfer's torque points toward the nearest gap once
+the teeth are within ~0.25 mm of it; further off, on the flat tops, the wrist reads no torque
+about z.
+
+Measured (session 5, 2 cores at load average 6-7; commands in the issue-14 notes):
+
+- expert (``crdagger eval --policy expert``): 20/20 on the fixed test cases, every stage;
+- position-only stand-in (``--policy degraded-expert``): fixed cases 4/20 on the axis, 0/20
+  meshed (the un-meshed gear: 4/20 seated, the same 4); over three fresh lists
+  (``--case-seed 7, 8, 9``) 14/60 on the axis, 1/60 meshed. Every other failure is the
+  un-meshed gear's, on the axis rim before the teeth;
+- stand-in + simulated human, delta (``crdagger collect --mode delta --policy degraded-expert
+  --episodes 20``): 20/20 (26 corrections; the un-meshed gear 20/20 with 20);
+- cost: closed loop ~3.2 k vs ~4.1 k physics steps/s for the un-meshed gear (median of 6
+  interleaved expert episodes each; ~0.7 vs ~0.46 s wall per episode, 4.25 vs 3.95 s
+  simulated); raw ``mj_step`` 24 k steps/s with the teeth pressed on the tops (13 contacts),
+  131 k in free air (185 k un-meshed: the 64 extra geoms cost the broadphase little).
 
 Stages: ``aligned_over_axis`` → ``started_on_axis`` → ``meshed`` (the teeth 1.5 mm into the
 neighbour's gaps, centred on the axis, on a gap: a physics predicate, ``is_meshed``) →
