@@ -346,3 +346,39 @@ def test_an_old_gear_checkpoint_evaluates_on_the_un_meshed_variant_and_is_refuse
     assert r.exit_code == 2, r.output
     out = " ".join(plain(r.output).split())
     assert "gear-insert-nomesh" in out and "Traceback" not in out
+
+
+def test_the_teeth_hold_the_controllers_full_press_without_tunnelling(task):
+    # A reference 4 cm below the tip saturates the admittance spring (20 N) on the teeth's tops
+    # (case 0 lands 1.2 mm off a gap): the gear stays on them, no deep contact, no warning.
+    class Press:
+        done = False
+
+        def reset(self, physics):
+            tip = task.axis_tip(physics).copy()
+            self.traj = _script.PoseTrajectory(physics.robot.tcp_pose().copy())
+            self.traj.add(_script.pose(tip + [0.0, 0.0, 0.002]), 1.5)
+            self.traj.add(_script.pose(tip + [0.0, 0.0, -0.04]), 1.0)
+            self.traj.hold(1.5)
+
+        def act(self, t_s, physics, obs):
+            self.done = t_s > self.traj.end_time
+            return self.traj.at(t_s), np.zeros(6)
+
+        def clear_commands(self):
+            pass
+
+        def resume(self, t_s):
+            pass
+
+        def streams(self):
+            return {}
+
+    case = task.test_case(0)
+    ph = task.make_physics(case)
+    rec = run_episode(task, case, Press(), seed=0, physics=ph)
+    assert rec.meta["stage_results"]["started_on_axis"] and not rec.meta["stage_results"]["meshed"]
+    assert rec.streams["robot"]["wrench_contact"][-300:, 2].mean() > 19.0
+    _, dz = task._errors(ph)
+    assert abs(dz - TOUCH_DZ) < 5e-4
+    assert rec.meta["health"]["max_penetration_m"] < 2e-4 and rec.meta["health"]["warnings"] == {}
