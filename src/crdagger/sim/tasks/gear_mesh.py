@@ -273,6 +273,7 @@ class GearMeshTask(GearInsertTask):
             + "\n".join(teeth)
             + "\n      </body>"
         )
+        # The un-meshed scene draws the neighbour as a plain disk; the toothed one replaces it.
         old = spec.world_xml
         i = old.index('      <geom name="neighbour_gear"')
         j = old.index("\n", i)
