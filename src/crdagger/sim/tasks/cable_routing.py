@@ -57,8 +57,8 @@ policy ran; MEASURED facts are marked):
   pitched groove's rise adds a bending shape that also scales with E I. MEASURED, the height
   the privileged expert ends up holding the hand at, relative to the slot centre, over the
   three clips: demo cables (E·I 4-9 × 10⁻⁵ N·m²) -4.6 to -10 mm; the test cables (20 cases):
-  E·I 2e-5 (white) -3.5 to +18 mm, 3e-5 (red) -0.5 to -5.6, 1.2e-4 (blue) -10 to -14,
-  1.8e-4 (yellow) -13 to -16, 3e-4 (green) -15 to -18. A policy that holds the demos' height
+  E·I 2e-5 (white) -3.4 to +19 mm, 3e-5 (red) -0.1 to -5.6, 1.2e-4 (blue) -10 to -14,
+  1.8e-4 (yellow) -13 to -16, 3e-4 (green) -16 to -18. A policy that holds the demos' height
   (-8 mm) puts the stiff test cables 2-10 mm too high (over the upper jaw: missed) and the
   soft ones 2-26 mm too low (stuck); measured at clip 1 (below), hand offsets of -5 and 0 mm
   route the cable, +5 and -8 mm do not.
@@ -86,9 +86,11 @@ energy in the stiff cables to fling them out of the groove).
 Expert and stand-in (:class:`CableExpert`), measured (all 20 test cases, case ``i`` run as
 ``run_episode(task, case, task.expert(case, default_rng(i), source, use_force), seed=i)``):
 
-- Privileged expert 19/20 (95%). Its failure (case 2: the softest cable, the farthest fixed
-  end) routes clips 1 and 2 and misses clip 3: the height servo hit +18 mm and the cable still
-  hung below the slot.
+- Privileged expert 19/20 (95%; deepest penetration 1.0 mm, no MuJoCo warning). Its failure
+  (case 2: the softest cable, the farthest fixed end) routes clips 1 and 2 and is stuck at
+  clip 3's lower lip (the span 6.7 mm out on the mouth's side, 2.3 mm below the slot's centre,
+  the hand lifted to +19 mm): the servo was still raising it when the sweep ended. A 2.5x
+  faster servo lifted it over the clip instead (missed), so the gain stayed.
 - Position-only stand-in (``source="observed"``, ``use_force=False``: the clip estimates and
   the demos' hand height ``NOMINAL_LIFT_M``) 4/20 (20%): white (softest) 0/4, red 3/4, blue
   1/4, yellow 0/4, green 0/4. The stiff cables mostly fail at clip 1 (9 of 12 never route
@@ -150,14 +152,11 @@ from crdagger.sim.tasks.base import (
     TrainingDefaults,
 )
 
-# Geometry [m]. The rail's frame: x along the route, y across it, z up from the floor.
+# Geometry [m], in world: x along the route, y across it, z up from the floor.
 POST_TOP = 0.40
-"""The clips (and the clamp) stand on their own narrow posts 40 cm above the floor (more than
-the cable beyond the fingers is long), with nothing
-between them: the cable beyond the fingers hangs in the air below the hand and swings through
-the gaps, instead of lying on a board among the clips and snagging them (a first version on a
-continuous board had the loose end dragged across the next clip, which tore the routed cable
-out of the clips)."""
+"""Height of the clips' bases [m]: each clip (and the clamp) stands on its own narrow post, 40 cm
+(more than the cable beyond the fingers is long) above the floor, nothing between them (the
+module docstring says why)."""
 CABLE_RADIUS = 0.002
 """A 4 mm USB cable."""
 CABLE_LENGTH = 0.50
@@ -167,13 +166,13 @@ CABLE_MASS_PER_M = 0.03
 NOMINAL_EI = 6.0e-5
 """Bending stiffness [N·m²] of the demo cables' median (E·I with I = π d⁴ / 64)."""
 CLIP_X = (0.10, 0.21, 0.32)
-"""Clip centres along the rail [m]."""
+"""Clip centres along x [m]."""
 CLIP_MOUTH = (1, -1, 1)
 """Which side (+y / -y) each clip's mouth opens to: a slalom, so the cable bent around each
 clip presses it against the clip's back wall."""
 CLIP_LENGTH = 0.016
 SLOT_Z = 0.03
-"""Slot centre height above the rail top."""
+"""Slot centre height above the clip's base [m]."""
 SLOT_GAP = 0.0055
 """Slot height: the 4 mm cable has 1.5 mm of play."""
 SLOT_DEPTH = 0.007
@@ -191,7 +190,7 @@ not tunnel). The groove's own (higher priority, for its low friction) would othe
 the cable's with the scene default, which let the light vertices sink 2 mm into a 3 mm wall and
 pass through it."""
 SWEEP_AHEAD = 0.055
-"""How far past clip k (in x) the hand sweeps across the rail."""
+"""How far past clip k (in x) the hand sweeps across the clips' line [m]."""
 SWEEP_SIDE = 0.045
 """Hand's distance from the clip line (y) before and after a sweep."""
 
@@ -202,14 +201,14 @@ FIXED_ENDS = (
     (-0.03, 0.0, 0.006),
 )
 """Fixed-end (clamp) locations of the test cases (x, y, z) [m], z relative to the slot centre
-height (the paper's four). The clamp points along the rail (+x), in line with the clips."""
+height (the paper's four). The clamp points along +x, in line with the clips."""
 GRASP_START = (-0.01, 0.045, 0.004)
 """Where the fingers hold the cable at the start, relative to clip 1's slot centre [m]:
-beside the rail on clip 1's mouth side, just before it."""
+beside the clips' line on clip 1's mouth side, just before it."""
 
 
 def slot_band(which: str = "centre") -> float:
-    """Slot heights above the rail [m]: ``lo``/``hi`` faces, ``centre``."""
+    """Slot heights above the clip's base [m]: ``lo``/``hi`` faces, ``centre``."""
     return {"lo": SLOT_Z - SLOT_GAP / 2, "hi": SLOT_Z + SLOT_GAP / 2, "centre": SLOT_Z}[which]
 
 
@@ -304,7 +303,7 @@ def _gripper_tool() -> ToolSpec:
 
 
 def _clip_xml(k: int) -> str:
-    """Clip ``k`` on the rail: a lower jaw from the rail up to the slot, a thin upper jaw, a
+    """Clip ``k`` on its post: a lower jaw from the post up to the slot, a thin upper jaw, a
     back wall, and rounded lips (capsules) at the mouth. Built with the mouth toward +y and
     turned 180° about z when it opens toward -y."""
     lo, hi = slot_band("lo"), slot_band("hi")
@@ -573,7 +572,7 @@ class CableRoutingTask(Task):
 
     def span_at_clip(self, physics: TaskPhysics, k: int, points=None) -> np.ndarray | None:
         """Where the cable's span (from the fixed end to the fingers) crosses clip ``k``'s x:
-        ``(2,)`` [m] = (across the rail toward the clip's mouth, height) relative to the slot
+        ``(2,)`` [m] = (across the clips' line toward the clip's mouth, height) relative to the slot
         centre (the last crossing before the fingers); None if the span does not reach it."""
         p = self.cable_points(physics) if points is None else points
         tcp = physics.data.site_xpos[physics.ids["tcp"]]
@@ -703,13 +702,14 @@ SERVO_GAIN_PER_S = 2.0
 
 
 class CableExpert(Policy):
-    """Scripted routing in the rail's frame. Per clip k: move beside the rail past the clip
+    """Scripted routing in world. Per clip k: move beside the clips' line past the clip
     (``SWEEP_AHEAD`` beyond it, ``SWEEP_SIDE`` on its mouth's side), then sweep across the
-    rail to the other side, so the span from the previous clip is swept into clip k's mouth and
+    line to the other side, so the span from the previous clip is swept into clip k's mouth and
     bent around its back wall. The groove keeps yaw along the span (planned at the waypoints).
 
     Hand height: privileged, it is servoed (at 50 Hz) so the span crosses clip k at the
-    slot's centre (the true cable height there); ``source="observed"`` plans on the running
+    slot's centre (the true cable height there), starting each clip at the height that routed
+    the previous one; ``source="observed"`` plans on the running
     mean of the clip estimates with the lift that suits the demo cables (``NOMINAL_LIFT_M``): a
     position-only policy reproduces its demos' hand heights and cannot see a cable's stiffness.
     ``height_offset_m`` raises (lowers) that height by a fixed amount, to measure the clips'
@@ -745,6 +745,7 @@ class CableExpert(Policy):
         fixed = task.fixed_end(case)
         self._lift = np.array(NOMINAL_LIFT_M, dtype=float) + self.height_offset_m
         self._t_servo = 0.0
+        self._k = 0
         traj = _script.PoseTrajectory(T0.copy())
         traj.hold(0.3)
         self._t_clip = []
@@ -789,6 +790,12 @@ class CableExpert(Policy):
         else:
             est = self._slots
         k = self._clip_now(t_s)
+        if k != self._k:
+            if self.source == "privileged":
+                # Start the next clip at the height that routed this one (the same cable sags
+                # alike at the next clip): the hand's reference stays continuous.
+                self._lift[k] = self._lift[self._k]
+            self._k = k
         if self.source == "privileged" and t_s >= self._t_servo:
             # At 50 Hz (a cable state read costs ~50 µs; the 500 Hz tick has no time for it).
             self._t_servo = t_s + SERVO_PERIOD_S
