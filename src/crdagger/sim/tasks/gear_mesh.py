@@ -50,7 +50,7 @@ does (knowing the phase) and what the simulated human does (twisting the handle:
 the teeth are within ~0.25 mm of it; further off, on the flat tops, the wrist reads no torque
 about z.
 
-Measured (session 5, 2 cores at load average 6-7; commands in the issue-14 notes):
+Measured (session 5, 2 cores shared, load average 5-7):
 
 - expert (``crdagger eval --policy expert``): 20/20 on the fixed test cases, every stage;
 - position-only stand-in (``--policy degraded-expert``): fixed cases 4/20 on the axis, 0/20
