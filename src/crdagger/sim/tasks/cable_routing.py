@@ -107,16 +107,19 @@ Expert and stand-in (:class:`CableExpert`), measured (all 20 test cases, case ``
   or is stuck — the stuck cable just slides through the low-friction groove as the hand goes
   on, so the clip's reaction never reaches the fingers. A force-aware policy has nothing to
   read at the clips; what tells a person is seeing the cable at the clip (the cue below
-  reads the cable's height there). Whether a higher groove friction (a pinching grasp) would
-  make the stuck cable felt, without stopping it sliding, is open.
+  reads the cable's height there). With a 6x grippier groove (friction 0.3, the same three
+  offsets) it stays so: 0.26-0.35 N in every case, the cable still slides. Only a cable that
+  cannot slide (a clamping grasp) would load the wrist, and the paper's groove lets it slide.
 
-Speed (this machine, 2 cores shared with other jobs, load 5-7; MuJoCo 4.0.1, 53 vertices,
-nv 216): raw ``mj_step`` ~3.6 k steps/s on the settled start state (1.0-1.4 k under load 6-10);
-a whole expert episode (8.7-9.5 s simulated, ~18 k physics steps) 6.5-7.3 s wall on a
-quieter machine (~1.3 k physics steps/s inside the 500 Hz loop, 1.3x real time) and 14-75 s
-when two episodes ran beside other jobs at load ~10 (the 20 test cases on 2 worker
-processes: 516 s for the expert). ``crdagger collect --mode expert --task
-cable-routing --episodes 4``: 4/4, 33 s for the 4 episodes (49 s with start-up).
+Speed (this machine, 2 cores shared with other jobs; MuJoCo 4.0.1, 53 vertices, nv 216; one
+process, ``run_episode`` of the expert on test cases 8 and 0): at load ~2, 4.8-5.3 s wall for
+an 8.7-9.5 s episode (1.6-2.0x real time, 1.6-2.0 k physics steps/s inside the 500 Hz loop;
+raw ``mj_step`` 5.1 k steps/s on the settled start state, fewer contacts); at load 5-7,
+6.5-7.3 s (1.3 k steps/s; raw 3.6 k). Contacts in the groove and the clips make the steps in
+the loop dearer than the raw rate; the task's own per-tick Python (the expert's hand-height
+servo, the cue's look) runs at 50 Hz. The 20 test cases on 2 worker processes: 182 s (load
+~2) to 516 s (load ~10). ``crdagger collect --mode expert --task cable-routing --episodes 4``:
+4/4, 33 s for the 4 episodes (49 s with start-up, load ~6).
 
 The simulated human's cue (:class:`crdagger.human.cues.CableCue`): raises or lowers the hand
 when the span meets the next clip more than 2.5 mm off the slot's centre. MEASURED (delta mode, the
