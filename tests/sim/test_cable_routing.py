@@ -271,3 +271,50 @@ def test_a_stiff_unseen_cable_defeats_the_stand_in_and_the_cue_fixes_it(task):
     rec = run_episode(task, case, pol, seed=16, human=human, mode="delta")
     assert rec.success and len(rec.meta["corrections"]) >= 1
     assert rec.meta["health"]["max_penetration_m"] < CABLE_RADIUS / 2
+
+
+def test_cli_lists_and_renders_the_task_and_refuses_an_unknown_case(tmp_path):
+    import json
+
+    from textutil import plain
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["tasks", "list", "--json"])
+    assert r.exit_code == 0, r.output
+    row = {d["name"]: d for d in json.loads(r.stdout)}["cable-routing"]
+    assert row["test_cases"] == 20 and row["obs_dim"] == 21
+    assert row["stages"] == ["clip1_routed", "clip2_routed", "clip3_routed"]
+    r = runner.invoke(
+        app, ["tasks", "show", "cable-routing", "--case", "20", "--out", str(tmp_path / "a.png")]
+    )
+    assert r.exit_code == 2 and "valid: 0..19" in plain(r.output)
+    png = tmp_path / "cable.png"
+    r = runner.invoke(app, ["tasks", "show", "cable-routing", "--case", "19", "--out", str(png)])
+    if r.exit_code != 0 and "rendering failed" in r.output:
+        pytest.skip("no offscreen GL here")
+    assert r.exit_code == 0, r.output
+    assert png.stat().st_size > 1000 and "cable-green-stiff" in plain(r.output)
+
+
+@pytest.mark.slow
+def test_cli_collects_an_expert_demo(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+    from crdagger.data.store import EpisodeStore
+
+    store = tmp_path / "demos"
+    r = CliRunner().invoke(
+        app,
+        ["collect", "--mode", "expert", "--task", "cable-routing", "--episodes", "1"]
+        + ["--out", str(store), "--json", "--no-track"],
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["stages"]["clip3_routed"]["success"] == 1
+    ep = EpisodeStore.open(store).read_episode(0)
+    assert ep.meta.task == "cable-routing" and ep.meta.extra["case"]["cable"] == "demo"
