@@ -232,27 +232,19 @@ def test_two_rendered_gear_demos_train_an_image_base(gl, tmp_path, monkeypatch):
     from crdagger.runtime.stack import PolicyStack
     from crdagger.sim.tasks import get_task
 
-    class _ImageStack(PolicyStack):
-        """The runtime hook asked of the lead: the stack hands the episode's newest camera
-        frame to ``base.observe``."""
-
-        def reset(self, physics):
-            self._physics = physics
-            super().reset(physics)
-
-        def _observe(self, robot, t_s, obs):
-            if self._obs_seen is not None and obs is self._obs_seen:
-                return False
-            self._obs_seen = obs
-            self._hist = self.base.observe(obs, image=self._physics.episode["image"])
-            self._t_obs = t_s
-            return self.residual is not None
-
     task = get_task("gear-insert")
-    stack = _ImageStack(policy, seed=0)
+    stack = PolicyStack(policy, seed=0)
     cfg = RuntimeConfig(obs="image", duration_s=1.5, check_health=False)
     rec = run_episode(task, task.test_case(0), stack, seed=0, config=cfg)
     assert stack.n_base_calls == 2  # at 0 and 1.2 s, each from a history with frames
     assert isinstance(stack._hist, ObsFrames)
     np.testing.assert_array_equal(stack._hist.image[-1], rec.streams["image"]["rgb"][-1])
+    # Evaluation renders the camera for an image base without being told, in lockstep too.
+    from crdagger.evaluation.evaluate import EvalConfig, evaluate
+    from crdagger.runtime.policies import PolicySpec
+
+    ckpt = json.loads(r.stdout)["checkpoint"]
+    rt = RuntimeConfig(duration_s=1.0, check_health=False)
+    res = evaluate(task, PolicySpec(ckpt), EvalConfig(episodes=2, batch=2, runtime=rt))
+    assert len(res.results) == 2
     assert np.isfinite(rec.streams["base_commands"]["poses"]).all()

@@ -168,7 +168,7 @@ def _run_batch(task, spec, factory, items, runtime) -> list[EpisodeRecording]:
     for case_json, seed in items:
         case = task.case_from_json(case_json)
         rollouts.append(Rollout(case, factory(case, seed), seed, mode="none"))
-    recs = run_lockstep(task, rollouts, runtime)
+    recs = run_lockstep(task, rollouts, factory.runtime_for(runtime))
     for rec in recs:
         rec.meta["policy"] = spec.label
     return recs

@@ -173,7 +173,9 @@ def collect(
                 human = make_human(task, hmode, seed + 2)
                 mode = "whole-episode" if hmode == "whole-episode" else cfg.mode
             rollouts.append(Rollout(case, factory(case, seed), seed, human, mode))
-        for i, rec in enumerate(run_lockstep(task, rollouts, cfg.runtime), start=b):
+        for i, rec in enumerate(
+            run_lockstep(task, rollouts, factory.runtime_for(cfg.runtime)), start=b
+        ):
             rec.meta["policy"] = cfg.spec.label
             summary.results.append(rec.stage_results)
             summary.corrections.append(len(rec.meta.get("corrections", [])))
@@ -193,7 +195,9 @@ def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, i
             Rollout(c, factory(c, seed), seed, mode="none") for c, seed in plan[b : b + cfg.batch]
         ]
         # In order, as if one at a time: the rollouts past the last failure needed are dropped.
-        for j, rec in enumerate(run_lockstep(task, rollouts, cfg.runtime), start=b):
+        for j, rec in enumerate(
+            run_lockstep(task, rollouts, factory.runtime_for(cfg.runtime)), start=b
+        ):
             summary.rollouts_observed += 1
             if on_rollout is not None:
                 on_rollout(j, rec)

@@ -303,6 +303,7 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
     rng = np.random.default_rng(seed)
     if physics is None or physics.case != case:
         physics = task.make_physics(case, servo=cfg.servo)
+    physics.episode.pop("image", None)  # a reused physics: no frame of the last episode
     task.reset(physics, rng)
     robot = physics.robot
     robot.set_faults(cfg.faults, seed)

@@ -81,6 +81,14 @@ class PolicyFactory:
                         stacklevel=2,
                     )
 
+    def runtime_for(self, runtime):
+        """``runtime`` as this factory's policies need it: a base trained on wrist-camera
+        images gets the camera rendered (``obs="image"``)."""
+        from dataclasses import replace
+
+        sees = self._base is not None and self._base.image_shape is not None
+        return replace(runtime, obs="image") if sees and runtime.obs != "image" else runtime
+
     def __call__(self, case, seed: int):
         task, spec = self.task, self.spec
         if spec.base == "expert":

@@ -88,6 +88,8 @@ class PolicyStack(Policy):
         if residual is not None:  # validated once: a period the control loop cannot hit
             self._query_every = residual.geometry.query_ticks(self.rates.control_dt_s)
         self.seed = seed
+        self.base_sees_images = getattr(base, "image_shape", None) is not None
+        """The base needs wrist-camera frames: run it with ``RuntimeConfig(obs="image")``."""
         self.done = False
         self.paused = False
         self._tick = 0
@@ -139,9 +141,10 @@ class PolicyStack(Policy):
         return step_stacks([self], t_s, [physics], [obs])[0]
 
     # -- the phases of one tick (see step_stacks) ---------------------------------------------
-    def _observe(self, robot, t_s: float, obs: np.ndarray) -> bool:
-        """Take a new observation (the runtime passes the same array between 10 Hz frames);
-        True when the residual needs its embedding of the new history."""
+    def _observe(self, robot, t_s: float, obs: np.ndarray, image: np.ndarray | None) -> bool:
+        """Take a new observation (the runtime passes the same array between 10 Hz frames) and,
+        for a base on images, the wrist-camera frame rendered with it; True when the residual
+        needs its embedding of the new history."""
         bw = self._base_wrench
         if bw is not None and self._tick % self.base.force_stride == 0:
             bw[:-1] = bw[1:]
@@ -149,7 +152,10 @@ class PolicyStack(Policy):
         if self._obs_seen is not None and obs is self._obs_seen:
             return False
         self._obs_seen = obs
-        self._hist = self.base.observe(obs) if bw is None else self.base.observe(obs, bw)
+        kw = {} if image is None else {"image": image}
+        self._hist = (
+            self.base.observe(obs, **kw) if bw is None else self.base.observe(obs, bw, **kw)
+        )
         self._t_obs = t_s
         return self.residual is not None
 
@@ -248,7 +254,12 @@ def step_stacks(
 
     n = len(stacks)
     robots = [p.robot for p in physics]
-    todo = [i for i in range(n) if stacks[i]._observe(robots[i], t_s, obs[i])]
+    # A base on images gets the frame the runtime rendered with this observation.
+    images = [
+        p.episode.get("image") if s.base_sees_images else None
+        for s, p in zip(stacks, physics, strict=True)
+    ]
+    todo = [i for i in range(n) if stacks[i]._observe(robots[i], t_s, obs[i], images[i])]
     for group in _by_model(todo, stacks, lambda s: s.base):
         embs = BasePolicy.encode_episodes(
             [stacks[i].base for i in group], [stacks[i]._hist for i in group]
