@@ -122,10 +122,12 @@ servo, the cue's look) runs at 50 Hz. The 20 test cases on 2 worker processes: 1
 4/4, 33 s for the 4 episodes (49 s with start-up, load ~6).
 
 The simulated human's cue (:class:`crdagger.human.cues.CableCue`): raises or lowers the hand
-when the span meets the next clip more than 2.5 mm off the slot's centre. MEASURED (delta mode, the
-stand-in's failures 0, 2, 6, 9, 12, 16): 5 of 6 then succeed, each with three corrections
-(one per clip, ~1-1.7 s each); case 2 (the softest cable, the farthest fixed end, the expert's
-own failure) still misses clip 3.
+when the span meets the next clip more than 2.5 mm off the slot's centre. MEASURED (delta mode,
+``SimulatedHuman(cue, cue.human, mode="delta", seed=i)`` on the stand-in, all 20 test cases):
+19/20 (stand-in alone 4/20), 59 corrections (3 per episode but one: one per clip, ~1-1.7 s
+each; it also corrects 4 cases the stand-in routes alone, whose error exceeds 2.5 mm); the one
+failure is case 2, the expert's own (clip 3). ``crdagger collect --task cable-routing --policy
+degraded-expert --episodes 2 --no-track``: 1/2, 6 corrections, 20 s.
 
 Not yet (issue 14 item 1): the base policy on 200 demos and the studies; a reason for force
 to matter at the clips (above); the expert's case 2.
