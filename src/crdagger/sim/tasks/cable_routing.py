@@ -375,8 +375,9 @@ class CableRoutingTask(Task):
     )
     """NOT MEASURED on this task: the paper's 200 demos, and the gear's measured ~4k base fit
     steps (90 epochs on 150 gear demos of ~7 s) scaled to 200 demos of ~9 s (55 epochs); the
-    gear's residual epochs. 200 demos fit: ~9 s simulated each, collected at ~1-3 s wall per
-    simulated second on this machine (module docstring, "Speed"), i.e. ~1 h on 2 workers."""
+    gear's residual epochs. 200 demos fit: ~9 s simulated each, 5-7 s wall per episode on a
+    quiet machine (module docstring, "Speed"): ~10 min on 2 workers, 30-60 min when the
+    machine is loaded."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.15, 0.0, 0.41),
         "distance": 0.5,
