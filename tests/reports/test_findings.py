@@ -31,7 +31,7 @@ from crdagger.reports.findings import (
 REPO = Path(__file__).parents[2]
 
 
-def _run(tmp_path, study, outcomes, task="gear-insert", levels=None, matched=None):
+def _run(tmp_path, study, outcomes, task="gear-insert-nomesh", levels=None, matched=None):
     """A study directory's arms: ``outcomes`` arm -> per seed the successes per case."""
     arms, ids = [], {}
     for arm, per_seed in outcomes.items():
@@ -79,7 +79,7 @@ def test_rows_of_an_update_method_study_hold_its_pooled_paired_numbers(tmp_path)
         },
     )
     rep = findings_report([run])
-    (gear,) = [r for r in _rows(rep, "1") if r["task"] == "gear-insert"]
+    (gear,) = [r for r in _rows(rep, "1") if r["task"] == "gear-insert-nomesh"]
     assert (gear["arm"], gear["reference"], gear["seeds"], gear["pairs"]) == (
         "compliant-residual",
         "base",
@@ -101,13 +101,13 @@ def test_rows_of_an_update_method_study_hold_its_pooled_paired_numbers(tmp_path)
         "base-s0": "run-base-0",
         "base-s1": "run-base-1",
     }
-    assert "crdagger ablate update-method --task gear-insert --seeds 2" in gear["command"]
+    assert "crdagger ablate update-method --task gear-insert-nomesh --seeds 2" in gear["command"]
     assert f"--study-dir {tmp_path / 'update-method'}" in gear["command"]
     # the recorded number stays beside ours, with its source
-    assert gear["recorded"]["text"] == RECORDED["1"]["gear-insert"].text()
+    assert gear["recorded"]["text"] == RECORDED["1"]["gear-insert-nomesh"].text()
     assert "not regenerated" in gear["recorded"]["source"]
 
-    (force,) = [r for r in _rows(rep, "2") if r["task"] == "gear-insert"]
+    (force,) = [r for r in _rows(rep, "2") if r["task"] == "gear-insert-nomesh"]
     assert (force["arm"], force["reference"]) == ("compliant-residual", "residual")
     assert force["difference"] == pytest.approx((7 - 5) / 8)
     assert "--against residual" in force["command"]
@@ -192,10 +192,10 @@ def test_a_study_whose_store_is_gone_is_said_on_its_rows_and_hides_no_other(tmp_
     )
     shutil.rmtree(next(a.store for a in broken.arms if a.arm == "compliant-residual"))
     rep = findings_report([broken])
-    (gear,) = [r for r in _rows(rep, "1") if r["task"] == "gear-insert"]
+    (gear,) = [r for r in _rows(rep, "1") if r["task"] == "gear-insert-nomesh"]
     assert gear["reproduces"] == "not run" and "could not be read" in gear["note"]
     assert str(broken.directory) in gear["note"]
-    (finetune,) = [r for r in _rows(rep, "5") if r["task"] == "gear-insert"]
+    (finetune,) = [r for r in _rows(rep, "5") if r["task"] == "gear-insert-nomesh"]
     assert finetune["difference"] == pytest.approx(-0.5)  # read from the stores still there
 
 

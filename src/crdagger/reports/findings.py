@@ -164,27 +164,27 @@ _S2 = "docs/training.md, session 2 (training-case corrections), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
-        "gear-insert": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
+        "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
         "book-flip": Recorded((55, 60), (41, 60), 3, _S3, 0.23, (0.13, 0.35)),
     },
     "2": {
-        "gear-insert": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
+        "gear-insert-nomesh": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
         "book-flip": Recorded((55, 60), (56, 60), 3, _S3, -0.02, (-0.10, 0.05)),
     },
     "3": {
-        "gear-insert": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
+        "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
         "book-flip": Recorded((38, 40), (33, 40), 2, _S3, 0.12, (-0.02, 0.28)),
     },
     "4": {
-        "gear-insert": Recorded((2, 20), (3, 20), 1, _S2),
+        "gear-insert-nomesh": Recorded((2, 20), (3, 20), 1, _S2),
         "book-flip": Recorded((13, 20), (13, 20), 1, _S3),
     },
     "5": {
-        "gear-insert": Recorded((9, 60), (11, 60), 3, _S3, -0.03, (-0.13, 0.07)),
+        "gear-insert-nomesh": Recorded((9, 60), (11, 60), 3, _S3, -0.03, (-0.13, 0.07)),
         "book-flip": Recorded((27, 60), (41, 60), 3, _S3, -0.23, (-0.35, -0.13)),
     },
     "5-kl": {  # the runs paired each arm with the base only: the rates' difference, no CI
-        "gear-insert": Recorded((12, 60), (9, 60), 3, _S3),
+        "gear-insert-nomesh": Recorded((12, 60), (9, 60), 3, _S3),
         "book-flip": Recorded((34, 60), (27, 60), 3, _S3),
     },
     "batch-size": {
@@ -197,14 +197,14 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         ),
     },
     "multi-batch": {
-        "gear-insert": Recorded((26, 60), (28, 60), 3, _S3, -0.03, (-0.18, 0.13)),
+        "gear-insert-nomesh": Recorded((26, 60), (28, 60), 3, _S3, -0.03, (-0.18, 0.13)),
     },
     "sampling": {
-        "gear-insert": Recorded((23, 60), (24, 60), 3, _S2, -0.02, (-0.15, 0.13)),
+        "gear-insert-nomesh": Recorded((23, 60), (24, 60), 3, _S2, -0.02, (-0.15, 0.13)),
         "book-flip": Recorded((55, 60), (57, 60), 3, _S2, -0.03, (-0.12, 0.05)),
     },
     "sampling-around": {
-        "gear-insert": Recorded(
+        "gear-insert-nomesh": Recorded(
             (23, 60),
             (23, 60),
             3,
@@ -216,10 +216,10 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "book-flip": Recorded((55, 60), (55, 60), 3, _S2, 0.0, (-0.05, 0.05)),
     },
     "decomposition": {
-        "gear-insert": Recorded((11, 20), (5, 20), 1, _S3_TRAIN),
+        "gear-insert-nomesh": Recorded((11, 20), (5, 20), 1, _S3_TRAIN),
     },
     "tracking": {
-        "gear-insert": Recorded(
+        "gear-insert-nomesh": Recorded(
             (11, 20), (2, 20), 1, _S2, note="each arm vs its own base: p <= 0.04"
         ),
     },
