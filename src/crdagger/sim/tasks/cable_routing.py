@@ -94,9 +94,13 @@ Expert and stand-in (:class:`CableExpert`), measured (all 20 test cases, case ``
 - Position-only stand-in (``source="observed"``, ``use_force=False``: the clip estimates and
   the demos' hand height ``NOMINAL_LIFT_M``) 4/20 (20%): white (softest) 0/4, red 3/4, blue
   1/4, yellow 0/4, green 0/4. The stiff cables mostly fail at clip 1 (9 of 12 never route
-  it), the soft ones mostly at clips 2-3 — by the expert's lifts (above) the stiff ones
-  arrive 5-9 mm too high (missed), the soft ones too low (stuck); the mode per case was not
-  classified. MEASURED tolerance (the demo median cable at clip 1, the
+  it), the soft ones mostly at clips 2-3. Classified from the end state (the span at the
+  first clip not routed): 9 of the 16 failures passed over the clip (too high: the span
+  9-20 mm beyond the back wall; all stiff cables), 2 are stuck at the lower lip (too low:
+  9 mm out on the mouth's side, 10-17 mm below the slot; soft cables, clip 3), and in 5
+  (3 soft, 2 stiff) the cable's loose end was finally pulled out of the fingers: a cable
+  that missed or stuck on a clip takes a longer path and the 50 cm cable, just long enough
+  for the right route plus ~3-5 cm, runs out. MEASURED tolerance (the demo median cable at clip 1, the
   stand-in's hand forced off by a fixed amount, ``height_offset_m``; 3.6 s runs): -5 and
   0 mm route it; +5, +8, +12 mm miss it (the span passes over the upper jaw and ends 16 mm
   beyond the back wall, sagging behind the clip); -8 and -12 mm get stuck (the span stops at
