@@ -102,10 +102,11 @@ Expert and stand-in (:class:`CableExpert`), measured (all 20 test cases, case ``
   that missed or stuck on a clip takes a longer path and the 50 cm cable, just long enough
   for the right route plus ~2-7 cm, runs out.
 - MEASURED tolerance (the demo median cable at clip 1, the stand-in's hand forced off by a
-  fixed amount, ``height_offset_m``; 3.6 s runs): -5 and 0 mm route it; +5, +8, +12 mm miss it (the span passes over the upper jaw and ends 16 mm
-  beyond the back wall, sagging behind the clip); -8 and -12 mm get stuck (the span stops at
-  the lower lip, 6.6 mm out on the mouth's side, 13-15 mm below the slot's centre). The band
-  is not symmetric: the span sags a few mm more while it is swept.
+  fixed amount, ``height_offset_m``; 3.6 s runs): -5 and 0 mm route it; +5, +8, +12 mm
+  miss it (the span passes over the upper jaw and ends 16 mm beyond the back wall, sagging
+  behind the clip); -8 and -12 mm get stuck (the span stops at the lower lip, 6.6 mm out on
+  the mouth's side, 13-15 mm below the slot's centre). The band is not symmetric: the span
+  sags a few mm more while it is swept.
 - Force does NOT tell the failure here. MEASURED in the same runs: the largest lateral contact
   force at the wrist during the sweep is 0.14-0.18 N whether the cable goes in, passes over
   or is stuck — the stuck cable just slides through the low-friction groove as the hand goes
