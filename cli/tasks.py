@@ -103,6 +103,44 @@ def show_cmd(
     console.print(f"wrote {out}  ({task}, case {case}: {c.family})")
 
 
+@app.command("speed")
+def speed_cmd(
+    task: Annotated[str, typer.Argument(help="Task name (see `crdagger tasks list`).")],
+    episodes: Annotated[
+        int, typer.Option("--episodes", help="Expert episodes on the first test cases.")
+    ] = 3,
+    json: Annotated[
+        bool, typer.Option("--json", help="Print machine-readable output only.")
+    ] = False,
+) -> None:
+    """Time the privileged expert on the first test cases: physics steps/s, wall per episode."""
+    from crdagger.evaluation.speed import task_speed
+
+    t = _task(task)
+    try:
+        rows = task_speed(t, episodes)
+    except ValueError as e:
+        fail(str(e))
+    if json:
+        print_json({"task": t.name, "episodes": rows})
+        return
+    from rich.table import Table
+
+    table = Table(title=f"{t.name}: the privileged expert (wall times: this machine)")
+    for col in ("case", "success", "sim [s]", "wall [s]", "physics steps/s", "real time"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(
+            str(r["case"]),
+            "yes" if r["success"] else "no",
+            f"{r['sim_s']:.2f}",
+            f"{r['wall_s']:.2f}",
+            f"{r['physics_hz']:,.0f}",
+            f"{r['realtime_factor']:.1f}x",
+        )
+    console.print(table)
+
+
 @app.command("replay")
 def replay_cmd(
     store: Annotated[

@@ -105,3 +105,17 @@ def test_show_renders_a_belt_case(tmp_path):
         pytest.skip("no offscreen GL here")
     assert r.exit_code == 0, r.output
     assert png.stat().st_size > 1000
+
+
+def test_tasks_speed_times_the_expert(tmp_path):
+    r = CliRunner().invoke(
+        app, ["tasks", "speed", "gear-insert-nomesh", "--episodes", "1", "--json"]
+    )
+    assert r.exit_code == 0, r.output
+    (row,) = json.loads(r.stdout)["episodes"]
+    assert row["success"] and row["sim_s"] > 1.0
+    # 500 Hz control, one physics step per tick on this task: the two rates agree.
+    assert row["physics_hz"] == pytest.approx(row["control_hz"])
+    assert row["realtime_factor"] == pytest.approx(row["sim_s"] / row["wall_s"])
+    r = CliRunner().invoke(app, ["tasks", "speed", "gear-insert-nomesh", "--episodes", "0"])
+    assert r.exit_code == 2 and "episodes must be in 1..20" in plain(r.output)
