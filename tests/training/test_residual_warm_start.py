@@ -200,8 +200,9 @@ def test_dagger_finetune_trains_round_1_from_round_0_on_the_newest_store_only(ho
     from crdagger.studies.dagger import DaggerConfig, run_dagger
 
     with pytest.raises(ValueError, match="set cumulative=False"):
-        DaggerConfig(task="gear-insert", finetune=True)
-    task = get_task("gear-insert")
+        DaggerConfig(task="gear-insert-nomesh", finetune=True)
+    # The gear without meshing: its simulated human corrects an untrained tiny base reliably.
+    task = get_task("gear-insert-nomesh")
     demos = ws.new_store_path(task.name, "demos")
     collect_to_store(task, CollectConfig(mode="expert", episodes=2), demos)
     base = ws.new_model_dir(task.name, "base")
