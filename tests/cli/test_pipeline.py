@@ -82,6 +82,13 @@ def test_repo_pipeline_specs_parse():
     root = Path(__file__).resolve().parents[2] / "experiments"
     assert load_pipeline_spec(root / "pipeline.toml").demos == 150
     assert load_pipeline_spec(root / "quick" / "pipeline.toml").demos == 40
+    small = load_pipeline_spec(root / "pipeline-book-small.toml")
+    assert (small.task, small.demos, small.corrections, small.whole_episode) == (
+        "book-flip",
+        60,
+        30,
+        0,  # the book decomposes with zero-label: no whole-episode corrections
+    )
 
 
 def test_pipeline_sizes_are_the_tasks_measured_ones_unless_a_spec_or_flag_says_otherwise(tmp_path):
