@@ -159,7 +159,7 @@ def collect(
     t0 = time.perf_counter()
     factory = PolicyFactory(task, cfg.spec)
     if cfg.mode == "offline":
-        plan = _offline_plan(task, cfg, factory, summary, on_rollout)
+        plan = offline_plan(task, cfg, factory, summary, on_rollout)
         factory = PolicyFactory(task, PolicySpec("expert"))
     else:
         plan = plan_cases(task, cfg)
@@ -185,7 +185,7 @@ def collect(
     return summary
 
 
-def _offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, int]]:
+def offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, int]]:
     """Observe the policy on up to ``max_rollouts`` cases; return demo slots on the failures."""
     n = cfg.max_rollouts or 2 * cfg.episodes
     failed: list[tuple[Case, int]] = []

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
-from crdagger.runtime.collect import CollectConfig, CollectSummary, _offline_plan, plan_cases
+from crdagger.runtime.collect import CollectConfig, CollectSummary, offline_plan, plan_cases
 from crdagger.runtime.episode import EpisodeRecording, run_episode
 from crdagger.runtime.policies import PolicyFactory
 from crdagger.sim.tasks.base import Task
@@ -86,7 +86,7 @@ def collect_interactive(
             cfg = replace(cfg, first_episode=len(writer.store))
             factory = PolicyFactory(task, cfg.spec)
             if cfg.mode == "offline":
-                plan = _offline_plan(task, cfg, factory, summary, None)
+                plan = offline_plan(task, cfg, factory, summary, None)
             else:
                 plan = plan_cases(task, cfg)
             for i, (case, seed) in enumerate(plan):
