@@ -156,16 +156,41 @@ def pipeline(
     from rich.table import Table
 
     final = state.outputs["eval"]["summary"]
-    tab = Table(title=f"{task}: stage-wise success on the test cases")
+    tab = Table(title=f"{task}: stage-wise success on the test cases (Wilson 95% CI)")
     tab.add_column("stage")
     for arm in final:
         tab.add_column(arm, justify="right")
+    cells = _stage_cells(Path(state.outputs["report"]["path"]) / "summary.json", task, final)
     for s in get_task(task).stages:
-        tab.add_row(s, *[f"{final[a][s]:.0%}" for a in final])
+        tab.add_row(s, *[cells[a][s] for a in final])
     console.print(tab)
     console.print(
         f"report: {state.outputs['report']['path']}   MLflow parent run: {state.parent_run_id}"
     )
+
+
+def _stage_cells(summary_json: Path, task: str, final: dict) -> dict[str, dict[str, str]]:
+    """``arm -> stage -> "16/20 80% [58%, 92%]"`` from the stage-wise report's summary (its
+    Wilson intervals); the bare rates of ``final`` where the report has no such arm."""
+    import json
+
+    try:
+        arms = json.loads(summary_json.read_text())["tasks"][task]
+    except (OSError, ValueError, KeyError):
+        arms = {}
+    out: dict[str, dict[str, str]] = {}
+    for arm, rates in final.items():
+        stages = arms.get(arm, {}).get("stages", {})
+        out[arm] = {}
+        for s, rate in rates.items():
+            r = stages.get(s)
+            if r is None:
+                out[arm][s] = f"{rate:.0%}"
+            else:
+                lo, hi = r["ci"]
+                n = arms[arm]["n"]
+                out[arm][s] = f"{r['successes']}/{n} {r['rate']:.0%} [{lo:.0%}, {hi:.0%}]"
+    return out
 
 
 def _sizes_line(cfg, sources: dict[str, str]) -> str:

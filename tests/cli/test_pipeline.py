@@ -2,6 +2,8 @@
 with every step a child run of one MLflow parent run."""
 
 import json
+import re
+from pathlib import Path
 
 from typer.testing import CliRunner
 
@@ -21,6 +23,7 @@ def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
         residual_epochs=1,
         eval_episodes=2,
         workers=1,
+        fit_threads=2,
     )
     state = new_state(cfg)
     tracker = get_tracker()
@@ -48,6 +51,9 @@ def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
     assert set(d["outputs"]) == set(STEPS)
     for k in first:
         assert d["outputs"][k]["path"] == first[k]["path"]
+    for model in ("base", "residual"):  # both trainings ran with the pipeline's threads
+        req = json.loads((Path(d["outputs"][model]["path"]) / "train_request.json").read_text())
+        assert req["fit"]["num_threads"] == 2
     final = d["outputs"]["eval"]["summary"]
     assert set(final) == {"base + compliant residual", "base"}
     children = get_tracker().children(d["parent_run_id"])
@@ -58,6 +64,8 @@ def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     out = " ".join(r.output.split())
     assert "sizes for gear-insert: demos 3 (resumed" in out and "base_epochs 1 (resumed" in out
+    # the final table gives each rate as successes/n with its Wilson interval
+    assert "Wilson 95% CI" in out and re.search(r"\b[0-2]/2 (0|50|100)% \[\d+%, \d+%\]", out)
 
 
 def test_pipeline_spec_is_validated(tmp_path):
@@ -89,6 +97,7 @@ def test_repo_pipeline_specs_parse():
         30,
         0,  # the book decomposes with zero-label: no whole-episode corrections
     )
+    assert small.fit_threads == 2 and load_pipeline_spec(root / "pipeline.toml").fit_threads == 1
 
 
 def test_pipeline_sizes_are_the_tasks_measured_ones_unless_a_spec_or_flag_says_otherwise(tmp_path):

@@ -57,6 +57,10 @@ class PipelineConfig:
     eval_episodes: int | None = None
     """Rollouts per arm (default: the task's 20 test cases)."""
     workers: int = 2
+    fit_threads: int = 1
+    """Torch threads of the two trainings (the fit loop's default, 1: on a shared machine two
+    collapse). The pipeline trains alone, so on an idle 2-core machine 2 fits a base 1.4x
+    faster (measured on book-flip); the weights then differ at float rounding."""
     seed: int = 0
 
     def __post_init__(self):
@@ -69,7 +73,14 @@ class PipelineConfig:
         for k in TRAINING_SIZES:
             if getattr(self, k) is None:
                 setattr(self, k, getattr(measured, k))
-        for k in ("demos", "base_epochs", "corrections", "residual_epochs", "workers"):
+        for k in (
+            "demos",
+            "base_epochs",
+            "corrections",
+            "residual_epochs",
+            "workers",
+            "fit_threads",
+        ):
             if getattr(self, k) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
         if not self.base_lr > 0:
@@ -257,7 +268,12 @@ def run_pipeline(
                     task=task.name,
                     data=(d,),
                     out_dir=o,
-                    fit=FitConfig(epochs=cfg.base_epochs, lr=cfg.base_lr, seed=cfg.seed),
+                    fit=FitConfig(
+                        epochs=cfg.base_epochs,
+                        lr=cfg.base_lr,
+                        seed=cfg.seed,
+                        num_threads=cfg.fit_threads,
+                    ),
                 ),
                 [FitMetrics(run)],
             )
@@ -318,7 +334,9 @@ def run_pipeline(
                     data=(d,),
                     out_dir=o,
                     base=b,
-                    fit=FitConfig(epochs=cfg.residual_epochs, seed=cfg.seed),
+                    fit=FitConfig(
+                        epochs=cfg.residual_epochs, seed=cfg.seed, num_threads=cfg.fit_threads
+                    ),
                 ),
                 [FitMetrics(run)],
             )
