@@ -141,10 +141,12 @@ class PolicyStack(Policy):
         return step_stacks([self], t_s, [physics], [obs])[0]
 
     # -- the phases of one tick (see step_stacks) ---------------------------------------------
-    def _observe(self, robot, t_s: float, obs: np.ndarray, image: np.ndarray | None) -> bool:
+    def _observe(self, physics, t_s: float, obs: np.ndarray) -> bool:
         """Take a new observation (the runtime passes the same array between 10 Hz frames) and,
-        for a base on images, the wrist-camera frame rendered with it; True when the residual
-        needs its embedding of the new history."""
+        for a base on images, the wrist-camera frame rendered with it
+        (``physics.episode["image"]``); True when the residual needs its embedding of the new
+        history."""
+        robot = physics.robot
         bw = self._base_wrench
         if bw is not None and self._tick % self.base.force_stride == 0:
             bw[:-1] = bw[1:]
@@ -152,7 +154,7 @@ class PolicyStack(Policy):
         if self._obs_seen is not None and obs is self._obs_seen:
             return False
         self._obs_seen = obs
-        kw = {} if image is None else {"image": image}
+        kw = {"image": physics.episode.get("image")} if self.base_sees_images else {}
         self._hist = (
             self.base.observe(obs, **kw) if bw is None else self.base.observe(obs, bw, **kw)
         )
@@ -254,12 +256,7 @@ def step_stacks(
 
     n = len(stacks)
     robots = [p.robot for p in physics]
-    # A base on images gets the frame the runtime rendered with this observation.
-    images = [
-        p.episode.get("image") if s.base_sees_images else None
-        for s, p in zip(stacks, physics, strict=True)
-    ]
-    todo = [i for i in range(n) if stacks[i]._observe(robots[i], t_s, obs[i], images[i])]
+    todo = [i for i in range(n) if stacks[i]._observe(physics[i], t_s, obs[i])]
     for group in _by_model(todo, stacks, lambda s: s.base):
         embs = BasePolicy.encode_episodes(
             [stacks[i].base for i in group], [stacks[i]._hist for i in group]
