@@ -249,9 +249,15 @@ class _EMA:
     @torch.no_grad()
     def update(self, model: nn.Module, step: int) -> None:
         decay = min(self.max_decay, max(0.0, 1.0 - (1.0 + step) ** -0.75))
-        for pe, p in zip(self.model.parameters(), model.parameters(), strict=True):
-            if p.requires_grad:
-                pe.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
+        pairs = [
+            (pe, p.detach())
+            for pe, p in zip(self.model.parameters(), model.parameters(), strict=True)
+            if p.requires_grad
+        ]
+        if pairs:  # one foreach call instead of a Python loop over the tensors
+            ema, live = map(list, zip(*pairs, strict=True))
+            torch._foreach_mul_(ema, decay)
+            torch._foreach_add_(ema, live, alpha=1.0 - decay)
         for be, b in zip(self.model.buffers(), model.buffers(), strict=True):
             be.copy_(b)
 
@@ -391,7 +397,10 @@ def fit(
         total = min(total, cfg.max_steps)
     eval_every = cfg.eval_every_steps or steps_per_epoch
 
-    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    # fused: one kernel over all tensors; the per-tensor loop was ~15% of a residual step here
+    opt = torch.optim.AdamW(
+        params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, fused=True
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(total, cfg.warmup_steps))
     ema = _EMA(model, cfg.ema_max_decay) if cfg.ema else None
     step, best, best_step, bad_evals = 0, math.inf, None, 0
