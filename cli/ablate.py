@@ -120,6 +120,7 @@ def ablate(
                 "reused": res.reused,
                 "failed": res.failed,
                 "wall_s": res.wall_s,
+                "cost": res.cost.to_dict("records"),
             }
         )
     else:
@@ -150,6 +151,12 @@ def _print_summary(res) -> None:
             vs,
         )
     console.print(tab)
+    cost = Table(title="where the jobs' time went (summed over jobs)")
+    for c in ("part", "seconds", "share"):
+        cost.add_column(c, justify="left" if c == "part" else "right")
+    for r in res.cost.to_dict("records"):
+        cost.add_row(r["part"], f"{r['seconds']:.0f}", f"{r['share']:.0%}")
+    console.print(cost)
     console.print(
         f"report: {res.report_dir}   MLflow parent run: {res.parent_run_id}   ({res.wall_s:.0f} s; {len(res.ran)} ran, {len(res.reused)} reused)"
     )

@@ -84,3 +84,36 @@ def test_arms_that_did_not_meet_the_same_rollouts_are_refused(tmp_path):
         paired_comparison([ArmEval("base", 0, base)], against="nope")
     with pytest.raises(InputError, match="every arm is a base arm"):
         paired_comparison([ArmEval("base", 0, base)])
+
+
+def test_study_cost_splits_each_job_and_adds_up():
+    from crdagger.reports.ablation_summary import study_cost
+
+    outputs = {
+        "collect": {
+            "store": "s",
+            "episodes": 4,
+            "rollouts_s": 10.0,
+            "policy_s": 4.0,
+            "wall_s": 11.0,
+        },
+        "labels": {"store": "l", "labels_s": 2.0, "wall_s": 2.5},
+        "arm": {
+            "eval_store": "e",
+            "train_s": 30.0,
+            "rollouts_s": 6.0,
+            "policy_s": 5.0,
+            "wall_s": 37.0,
+        },
+        "old": {"eval_store": "e2", "wall_s": 3.0},  # a job run before the split was recorded
+    }
+    cost = study_cost(outputs).set_index("part")
+    s = cost["seconds"]
+    assert s["training"] == 30.0
+    assert s["evaluation: simulation"] == 1.0 and s["evaluation: policy inference"] == 5.0
+    assert s["collection: simulation and human"] == 6.0 and s["collection: policy inference"] == 4.0
+    assert s["labels (decomposition)"] == 2.0
+    assert s["tracking and set-up"] == pytest.approx(1.0 + 0.5 + 1.0)
+    assert s["unsplit (jobs run before the split was recorded)"] == 3.0
+    assert s["total"] == 53.5 and s.drop("total").sum() == pytest.approx(53.5)
+    assert cost.loc["total", "share"] == 1.0

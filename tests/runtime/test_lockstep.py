@@ -87,6 +87,10 @@ def test_policy_stacks_in_lockstep_batch_their_calls_and_match_solo_to_rounding(
     p0 = together[0].streams["base_commands"]["poses"]
     p1 = together[1].streams["base_commands"]["poses"]
     assert not np.allclose(p0, p1)
+    # Each episode's share of the policy time: positive, and within the batch's wall time.
+    shares = [rec.meta["policy_s"] for rec in together]
+    assert all(s > 0 for s in shares)
+    assert sum(shares) < max(rec.meta["wall_time_s"] for rec in together)
 
 
 def test_a_batch_of_one_is_the_plain_episode_for_a_stack():

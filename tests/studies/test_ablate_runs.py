@@ -6,6 +6,7 @@ correction-method, multi-batch, tracking and main-comparison.
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from pathlib import Path
 
@@ -205,6 +206,17 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     ]
     per = res.per_seed
     assert (per.groupby("arm")["n"].first() == 1).all()
+
+    # where the time went: every part measured, the parts add up to the jobs' wall time
+    cost = res.cost.set_index("part")["seconds"]
+    assert "unsplit (jobs run before the split was recorded)" not in cost.index
+    for part in ("training", "evaluation: simulation", "evaluation: policy inference"):
+        assert cost[part] > 0, part
+    assert cost.drop("total").sum() == pytest.approx(cost["total"])
+    assert cost["tracking and set-up"] >= 0
+    walls = json.loads((res.directory / "state.json").read_text())["outputs"]
+    assert cost["total"] == pytest.approx(sum(o["wall_s"] for o in walls.values()))
+    assert json.loads((res.report_dir / "ablation.json").read_text())["cost"][-1]["part"] == "total"
 
     # the post-hoc analyses of docs/training.md read this study's stores and models
     lines = analysis_script("residual_on_axis.py", res.directory)

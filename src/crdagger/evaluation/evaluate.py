@@ -62,6 +62,8 @@ class EvalResult:
     results: list[dict[str, bool]]
     case_index: list[int]
     wall_s: float = 0.0
+    policy_s: float = 0.0
+    """Of ``wall_s``, the time spent asking the policies (the rest: simulation, stores)."""
 
     def table(self) -> pd.DataFrame:
         return stagewise_table(self.results, self.stages, self.label)
@@ -139,6 +141,7 @@ def evaluate(
     def take(j, rec):
         res.results.append(rec.stage_results)
         res.case_index.append(int(rec.meta["case_index"]))
+        res.policy_s += float(rec.meta.get("policy_s", 0.0))
         if on_episode is not None:
             on_episode(j, rec)
 

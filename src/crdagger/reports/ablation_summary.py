@@ -16,7 +16,7 @@ from typing import Any
 import pandas as pd
 from scipy.stats import binomtest
 
-__all__ = ["PER_SEED_COLUMNS", "per_seed_table", "summary_table"]
+__all__ = ["COST_PARTS", "PER_SEED_COLUMNS", "per_seed_table", "study_cost", "summary_table"]
 
 PER_SEED_COLUMNS = [
     "arm",
@@ -91,3 +91,52 @@ def summary_table(per_seed: pd.DataFrame) -> pd.DataFrame:
     ]
     summary["vs_base"] = summary["rate"] - summary["base_rate"].astype(float)
     return summary
+
+
+COST_PARTS = (
+    "training",
+    "evaluation: simulation",
+    "evaluation: policy inference",
+    "collection: simulation and human",
+    "collection: policy inference",
+    "labels (decomposition)",
+    "tracking and set-up",
+    "unsplit (jobs run before the split was recorded)",
+)
+"""Where a study's time goes, in the order :func:`study_cost` reports it."""
+
+
+def study_cost(outputs: Mapping[str, Mapping[str, Any]]) -> pd.DataFrame:
+    """Where the time of a study's jobs went: one row per part of :data:`COST_PARTS` with
+    ``seconds`` and ``share`` of the jobs' summed wall time (``total`` last).
+
+    ``outputs``: the jobs' recorded outputs (``state.json``). Rollouts (``rollouts_s``) are
+    split into policy inference (``policy_s``, timed around every policy call of the lockstep
+    loop) and the rest (physics, controller, simulated human, stores); ``train_s`` is a
+    training call, ``labels_s`` a decomposition; what a job's ``wall_s`` holds beyond them is
+    tracking (MLflow runs, artefacts) and loading. Jobs are summed, so with several workers the
+    total exceeds the study's wall time."""
+    secs = dict.fromkeys(COST_PARTS, 0.0)
+    total = 0.0
+    for out in outputs.values():
+        wall = float(out.get("wall_s", 0.0))
+        total += wall
+        known = ("rollouts_s", "train_s", "labels_s")
+        if not any(k in out for k in known):
+            secs[COST_PARTS[-1]] += wall
+            continue
+        rollouts, policy = float(out.get("rollouts_s", 0.0)), float(out.get("policy_s", 0.0))
+        kind = "evaluation" if "eval_store" in out else "collection"
+        sim = "evaluation: simulation" if kind == "evaluation" else COST_PARTS[3]
+        secs[sim] += rollouts - policy
+        secs[f"{kind}: policy inference"] += policy
+        secs["training"] += float(out.get("train_s", 0.0))
+        secs["labels (decomposition)"] += float(out.get("labels_s", 0.0))
+        secs["tracking and set-up"] += (
+            wall - rollouts - sum(float(out.get(k, 0.0)) for k in known[1:])
+        )
+    rows = [{"part": k, "seconds": v} for k, v in secs.items() if v > 0 or k != COST_PARTS[-1]]
+    rows.append({"part": "total", "seconds": total})
+    df = pd.DataFrame(rows)
+    df["share"] = df["seconds"] / total if total > 0 else 0.0
+    return df

@@ -106,6 +106,9 @@ class CollectSummary:
     results: list[dict[str, bool]] = field(default_factory=list)
     corrections: list[int] = field(default_factory=list)
     wall_s: float = 0.0
+    policy_s: float = 0.0
+    """Of ``wall_s``, the time spent asking the policies (the rest: simulation, the human,
+    stores)."""
     rollouts_observed: int = 0
     failures_found: int = 0
 
@@ -179,6 +182,7 @@ def collect(
             rec.meta["policy"] = cfg.spec.label
             summary.results.append(rec.stage_results)
             summary.corrections.append(len(rec.meta.get("corrections", [])))
+            summary.policy_s += float(rec.meta.get("policy_s", 0.0))
             if on_episode is not None:
                 on_episode(i, rec)
     summary.wall_s = time.perf_counter() - t0
@@ -199,6 +203,7 @@ def offline_plan(task, cfg, factory, summary, on_rollout) -> list[tuple[Case, in
             run_lockstep(task, rollouts, factory.runtime_for(cfg.runtime)), start=b
         ):
             summary.rollouts_observed += 1
+            summary.policy_s += float(rec.meta.get("policy_s", 0.0))
             if on_rollout is not None:
                 on_rollout(j, rec)
             if not rec.success:

@@ -257,7 +257,9 @@ def run_lockstep(
     batch one is latency-bound, and a batch of 16 costs about as much as 5 single calls.
     A single episode is a lockstep of one: the same code, bit for bit. An episode that ends
     leaves the batch; the others go on. ``wall_time_s`` of an episode is its start to its
-    end, shared with the batch it ran in.
+    end, shared with the batch it ran in; ``policy_s`` in its meta is its share of the time
+    spent asking the policies (a batched call split evenly over the episodes in it), so a
+    batch's simulation time is its wall time less the sum of ``policy_s``.
     """
     from crdagger.runtime.stack import PolicyStack, step_stacks
 
@@ -266,28 +268,37 @@ def run_lockstep(
     pending = {i: next(run) for i, run in enumerate(runs)}  # (t, physics, obs) of the next tick
     out: list[EpisodeRecording | None] = [None] * len(runs)
     policies = [r.policy for r in rollouts]
+    policy_s = [0.0] * len(runs)
+    clock = time.perf_counter
     while pending:
         live = list(pending)
         stacks = [i for i in live if isinstance(policies[i], PolicyStack)]
         refs = {}
         if stacks:
             t = pending[stacks[0]][0]  # every live episode is at the same tick
+            t0 = clock()
             got = step_stacks(
                 [policies[i] for i in stacks],
                 t,
                 [pending[i][1] for i in stacks],
                 [pending[i][2] for i in stacks],
             )
+            share = (clock() - t0) / len(stacks)
+            for i in stacks:
+                policy_s[i] += share
             refs = dict(zip(stacks, got, strict=True))
         for i in live:
             ref = refs.get(i)
             if ref is None:
                 t, physics, obs = pending[i]
+                t0 = clock()
                 ref = policies[i].act(t, physics, obs)
+                policy_s[i] += clock() - t0
             try:
                 pending[i] = runs[i].send(ref)
             except StopIteration as done:
                 out[i] = done.value
+                out[i].meta["policy_s"] = policy_s[i]
                 del pending[i]
     return out  # type: ignore[return-value]
 

@@ -119,6 +119,8 @@ class AblationResult:
     reused: list[str]
     failed: dict[str, str]
     wall_s: float
+    cost: Any = None
+    """pandas DataFrame: where the jobs' time went (:func:`~crdagger.reports.ablation_summary.study_cost`)."""
 
 
 Event = Callable[[str, str, str], None]
@@ -258,7 +260,14 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
         reused,
         dict(state.failed),
         time.perf_counter() - t0,
+        _cost(state.outputs),
     )
+
+
+def _cost(outputs: dict):
+    from crdagger.reports.ablation_summary import study_cost
+
+    return study_cost(outputs)
 
 
 def _schedule(
@@ -321,7 +330,7 @@ _METRIC_KEY = re.compile(r"[^\w.\- /:]")
 
 def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: AblationState):
     """Per-seed and summary tables, the stage-wise plot; saved and logged to the parent run."""
-    from crdagger.reports.ablation_summary import per_seed_table, summary_table
+    from crdagger.reports.ablation_summary import per_seed_table, study_cost, summary_table
     from crdagger.reports.stagewise import stagewise_success
     from crdagger.tracking import step
 
@@ -351,7 +360,8 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     )
     files = rep.save(out_dir)
     rep.close()
-    for name, df in (("summary.csv", summary), ("per-seed.csv", per_seed)):
+    cost = study_cost(outputs)
+    for name, df in (("summary.csv", summary), ("per-seed.csv", per_seed), ("cost.csv", cost)):
         df.to_csv(out_dir / name, index=False)
         files[name] = out_dir / name
     meta = {
@@ -361,6 +371,7 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
         "state": str(state.directory),
         "parent_run_id": parent.run_id,
         "failed": state.failed,
+        "cost": cost.to_dict("records"),
     }
     if cfg.levels() is not None:  # the curve over the budgets / the bases, and its finding
         meta["findings"] = _level_curve(cfg, summary, out_dir, files)

@@ -104,6 +104,8 @@ def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
         "episodes": len(ids),
         "success": success,
         "corrections": int(sum(summary.corrections)),
+        "rollouts_s": summary.wall_s,
+        "policy_s": summary.policy_s,
     }
 
 
@@ -122,6 +124,7 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
         la = 1000.0 * est["lookahead_s"]
         step.log_metrics(run, "labels", {"lookahead_fit_error_mm": est["error_mm"]})
     out = _fresh(Path(ctx.directory) / "stores" / f"{job.name}.zarr")
+    t0 = time.perf_counter()
     rep = decompose_store(
         src.path,
         DecomposeConfig(
@@ -132,6 +135,7 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
         ),
         out=out,
     )
+    labels_s = time.perf_counter() - t0
     if p["require_whole_episode"] and rep.whole_episode_episodes == 0:
         raise ValueError(
             f"store {src.path} has no whole-episode corrections, so the whole-episode arm would "
@@ -158,6 +162,7 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
         "strategy": p["strategy"],
         "tracking_warnings": len(rep.warnings),
         "train_frames": rep.train_frames,
+        "labels_s": labels_s,
     }
 
 
@@ -182,6 +187,8 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
         "stages": {r["stage"]: [int(r["success"]), int(r["n"])] for r in tab.to_dict("records")},
         "success": res.success_rate(),
         "n": len(res.results),
+        "rollouts_s": res.wall_s,
+        "policy_s": res.policy_s,
     }
 
 
@@ -222,9 +229,11 @@ def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
         max_episodes=p.get("max_episodes"),
     )
     step.log_policy(run, req.base)  # retrain: none, it starts from scratch
+    t0 = time.perf_counter()
     step.log_train(run, train(req, [step.FitMetrics(run)]))
+    train_s = time.perf_counter() - t0
     spec = PolicySpec(base, str(out)) if residual else PolicySpec(str(out))
-    return {**_evaluate(job, p, cfg, ctx, run, spec), "model": str(out)}
+    return {**_evaluate(job, p, cfg, ctx, run, spec), "model": str(out), "train_s": train_s}
 
 
 def _job_train_base(job, p, cfg, ctx, run, tracker) -> dict:
@@ -244,8 +253,9 @@ def _job_train_base(job, p, cfg, ctx, run, tracker) -> dict:
         model=p.get("model") or {},
         max_episodes=p["max_episodes"],
     )
+    t0 = time.perf_counter()
     step.log_train(run, train(req, [step.FitMetrics(run)]))
-    return {"model": str(out), "demos": p["max_episodes"]}
+    return {"model": str(out), "demos": p["max_episodes"], "train_s": time.perf_counter() - t0}
 
 
 def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
