@@ -48,6 +48,13 @@ def ablate(
             help="Run the child runs on this running Ray cluster (its head's host:port; implies --executor ray) [default: RAY_ADDRESS, else a local Ray started here].",
         ),
     ] = None,
+    obs: Annotated[
+        str | None,
+        typer.Option(
+            "--obs",
+            help="lowdim | image: the policies see the wrist camera too (needs an image base, `crdagger train --method base --obs image`, and offscreen GL: MUJOCO_GL=egl or osmesa); the study's directory and report are kept apart from the low-dim one's [default: lowdim].",
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -83,6 +90,7 @@ def ablate(
         "executor": "ray" if ray_address is not None else executor,
         "workers": workers,
         "ray_address": ray_address,
+        "obs": obs,
     }
     try:
         if spec is not None:
@@ -97,6 +105,13 @@ def ablate(
             cfg = AblationConfig(study=name, **{k: v for k, v in over.items() if v is not None})
     except SpecError as e:
         fail(str(e))
+    if cfg.obs == "image":
+        from crdagger.sim.camera import get_renderer
+
+        try:
+            get_renderer()  # no GL: say so before the study directory is made
+        except RuntimeError as e:
+            fail(str(e))
 
     def note(what, job, msg):
         if not json:
@@ -112,6 +127,7 @@ def ablate(
             {
                 "study": res.study,
                 "task": res.task,
+                "obs": res.obs,
                 "directory": str(res.directory),
                 "parent_run_id": res.parent_run_id,
                 "report": str(res.report_dir) if res.report_dir else None,
@@ -138,7 +154,10 @@ def _print_summary(res) -> None:
     if res.summary.empty:
         console.print("no arm finished: nothing to summarise")
         return
-    tab = Table(title=f"ablation {res.study} on {res.task}: final-stage success (Wilson 95% CI)")
+    seen = " (wrist camera)" if res.obs == "image" else ""
+    tab = Table(
+        title=f"ablation {res.study} on {res.task}{seen}: final-stage success (Wilson 95% CI)"
+    )
     for c in ("arm", "seeds", "success", "95% CI", "vs matched base"):
         tab.add_column(c, justify="left" if c == "arm" else "right")
     for r in res.summary.to_dict("records"):

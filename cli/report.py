@@ -405,7 +405,9 @@ def ablation_cmd(
     _finish(
         rep,
         t,
-        out if out is not None else report_dir(study, t) / "paired",
+        out
+        if out is not None
+        else report_dir(study, t, states[0].config.get("obs", "lowdim")) / "paired",
         json,
         no_track,
         {
@@ -461,6 +463,7 @@ def _study_runs(dirs: list[Path] | None) -> list:
                     levels=level_arms(c),
                     seeds=int(c.get("seeds", 1)),
                     settings={k: c[k] for k in _STUDY_SETTINGS if c.get(k) is not None},
+                    obs=c.get("obs", "lowdim"),
                 )
             )
         except (OSError, ValueError, KeyError) as e:  # JSONDecodeError is a ValueError

@@ -6,7 +6,8 @@ against ``reference`` on the same rollouts — with the direction the paper foun
 
 * ``+`` the arm beats the reference, ``-`` it does worse, ``0`` no clear difference.
 
-A row reads the latest study directory of the task that holds both arms and gives the arm's and
+A row reads the latest study directory of the task (and observation kind: an image study,
+``crdagger ablate --obs image``, has rows of its own) that holds both arms and gives the arm's and
 the reference's pooled success with Wilson 95% intervals, the seeds, the paired difference with
 its bootstrap 95% interval (:func:`crdagger.reports.ablation.paired_comparison`, the code of
 ``crdagger report ablation``), and whether the direction reproduces:
@@ -87,6 +88,9 @@ class StudyRun:
     """The seeds the study was configured with (for the command that reruns it)."""
     settings: Mapping[str, Any] = field(default_factory=dict)
     """What the study was run with that changes what it measures (sizes, labels), as shown."""
+    obs: str = "lowdim"
+    """What its policies saw: ``lowdim`` or ``image`` (the wrist camera). An image study's
+    rows are its own (task shown as ``<task> (image)``), never mixed with the low-dim study's."""
 
     def arm_names(self) -> list[str]:
         return list(dict.fromkeys(a.arm for a in self.arms))
@@ -398,8 +402,19 @@ def _rate(k: int, n: int) -> dict[str, Any]:
     return {"successes": k, "n": n, "rate": k / n, "ci_low": lo, "ci_high": hi}
 
 
-def _ablate_cmd(study: str, task: str, seeds: int = 3) -> str:
-    return f"crdagger ablate {study} --task {task} --seeds {seeds}"
+def _ablate_cmd(study: str, task: str, seeds: int = 3, obs: str = "lowdim") -> str:
+    image = " --obs image" if obs == "image" else ""
+    return f"crdagger ablate {study} --task {task} --seeds {seeds}{image}"
+
+
+def _task_label(row: Mapping[str, Any]) -> str:
+    """A row's task as shown: an image study's is marked, so it is not read as the low-dim's."""
+    return f"{row['task']} (image)" if row.get("obs") == "image" else row["task"]
+
+
+def _views(runs: Sequence[StudyRun], recorded: Sequence[str] = ()) -> list[tuple[str, str]]:
+    """The (task, obs) pairs with rows: every run's, then the recorded (low-dim) tasks."""
+    return list(dict.fromkeys([(r.task, r.obs) for r in runs] + [(t, "lowdim") for t in recorded]))
 
 
 def _runs(run: StudyRun, arms: Sequence[ArmEval]) -> dict[str, Any]:
@@ -439,9 +454,9 @@ def _paired(run: StudyRun, arm: str, ref: str) -> dict[str, Any]:
 
 def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
     kinds = {s.study for s in f.sources}
-    tasks = list(dict.fromkeys([r.task for r in runs if r.study in kinds] + list(f.recorded)))
+    views = _views([r for r in runs if r.study in kinds], list(f.recorded))
     rows = []
-    for task in tasks or [f.default_task]:
+    for task, obs in views or [(f.default_task, "lowdim")]:
         sources = [s for s in f.sources if s.tasks is None or task in s.tasks]
         row: dict[str, Any] = {
             "finding": f.key,
@@ -449,14 +464,15 @@ def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "paper": f.paper,
             "direction": f.direction,
             "task": task,
+            "obs": obs,
             "study": sources[0].study,
             "arm": sources[0].arm,
             "reference": sources[0].reference,
             "note": "",
-            "command": _ablate_cmd(sources[0].study, task),
+            "command": _ablate_cmd(sources[0].study, task, obs=obs),
             "reproduces": "not run",
         }
-        rec = f.recorded.get(task)
+        rec = f.recorded.get(task) if obs == "lowdim" else None  # recorded: low-dim studies
         row["recorded"] = (
             None
             if rec is None
@@ -467,7 +483,7 @@ def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
                 "note": rec.note,
             }
         )
-        found = _pick(sources, [r for r in runs if r.task == task])
+        found = _pick(sources, [r for r in runs if (r.task, r.obs) == (task, obs)])
         if found is not None:
             s, run, (arm, ref) = found
             row |= {"study": s.study, "arm": arm, "reference": ref, "note": s.note}
@@ -494,7 +510,7 @@ def _pick(sources: Sequence[Source], runs: Sequence[StudyRun]):
 def _regenerate(study: str, task: str, run: StudyRun, against: str | None) -> str:
     vs = f" --against {against}" if against and against != "base" else ""
     return (
-        f"{_ablate_cmd(study, task, run.seeds)}; crdagger report ablation {study} "
+        f"{_ablate_cmd(study, task, run.seeds, run.obs)}; crdagger report ablation {study} "
         f"--study-dir {run.directory}{vs}"
     )
 
@@ -502,24 +518,25 @@ def _regenerate(study: str, task: str, run: StudyRun, against: str | None) -> st
 def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
     claim, paper = LEVEL_FINDINGS[study]
     done = [r for r in runs if r.study == study and r.levels]
-    tasks = list(dict.fromkeys(r.task for r in done)) or ["gear-insert"]
     rows = []
-    for task in tasks:
+    for task, obs in _views(done) or [("gear-insert", "lowdim")]:
         row: dict[str, Any] = {
             "finding": study,
             "claim": claim,
             "paper": paper,
             "direction": "+",
             "task": task,
+            "obs": obs,
             "study": study,
             "arm": None,
             "reference": None,
             "note": "",
-            "command": _ablate_cmd(study, task),
+            "command": _ablate_cmd(study, task, obs=obs),
             "reproduces": "not run",
             "recorded": None,
         }
-        for run in reversed([r for r in done if r.task == task]):  # the latest that reads
+        mine = [r for r in done if (r.task, r.obs) == (task, obs)]
+        for run in reversed(mine):  # the latest that reads
             try:
                 row |= _level_row(study, run)
                 break
@@ -600,7 +617,7 @@ def _headline(rows: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
     return pd.DataFrame(
         {
             "finding": [r["finding"] for r in rows],
-            "task": [r["task"] for r in rows],
+            "task": [_task_label(r) for r in rows],
             "Δ pts [95% CI]": [_diff(r) for r in rows],
             "seeds": [",".join(map(str, r.get("seeds", []))) for r in rows],
             "reproduces": [r["reproduces"] for r in rows],
@@ -611,7 +628,7 @@ def _headline(rows: Sequence[Mapping[str, Any]]) -> pd.DataFrame:
 def findings_report(runs: Sequence[StudyRun]) -> Report:
     """The findings over ``runs`` (the workspace's study directories, oldest first).
 
-    Summary: ``rows`` (``<finding>:<task>`` -> the row with its numbers, runs and command, in
+    Summary: ``rows`` (``<finding>:<task>``, ``:image`` added for an image study -> the row with its numbers, runs and command, in
     the paper's order) and ``counts`` (rows per verdict). Tables: ``headline`` (one line per
     row, for reading) and ``findings`` (the numbers, flat). Inputs: every evaluation store
     read, with its digest."""
@@ -636,10 +653,15 @@ def findings_report(runs: Sequence[StudyRun]) -> Report:
         counts[r["reproduces"]] = counts.get(r["reproduces"], 0) + 1
     return Report(
         name="findings",
-        summary={"rows": {f"{r['finding']}:{r['task']}": r for r in rows}, "counts": counts},
+        summary={"rows": {_row_key(r): r for r in rows}, "counts": counts},
         tables={"headline": _headline(rows), "findings": pd.DataFrame(flat)},
         inputs=list(inputs.values()),
     )
+
+
+def _row_key(r: Mapping[str, Any]) -> str:
+    """``<finding>:<task>``, and ``:image`` for an image study's row."""
+    return f"{r['finding']}:{r['task']}" + (":image" if r.get("obs") == "image" else "")
 
 
 def _md_cell(x: Any) -> str:
@@ -674,7 +696,7 @@ def findings_markdown(report: Report, workspace: str = "") -> str:
         "",
     ]
     for r in rows:
-        out.append(f"### {r['finding']} on {r['task']}: {r['claim']}")
+        out.append(f"### {r['finding']} on {_task_label(r)}: {r['claim']}")
         out.append("")
         out.append(f"- paper: {r['paper']} (direction `{r['direction']}`)")
         if r["reproduces"] == "not run":

@@ -15,6 +15,7 @@ TOML (``tomllib``), with the fields grouped into sections::
     ray_address = "head-node:6379"  # executor = "ray" only: join a running cluster
     variants = ["uniform", "post-onset"]   # a subset of the study's variants (default: all)
     cumulative = true               # batch-size / multi-batch: train each round on all rounds
+    obs = "image"                   # lowdim (default) | image: the wrist camera (issue 15)
 
     [inputs]                        # default: the workspace's latest of each
     base = "data/models/book-flip/base-..."
@@ -66,6 +67,9 @@ STUDIES: tuple[str, ...] = (
     "base-quality",
 )
 EXECUTORS = ("local", "ray")
+OBS_KINDS = ("lowdim", "image")
+"""What a study's policies see (``crdagger collect/train --obs``): the task's pose estimates, or
+also the wrist camera's frames."""
 
 # The variants of each study, by name (what a spec's ``variants`` may list; the planners in
 # :mod:`crdagger.studies.ablate.plans` say what each one runs).
@@ -169,6 +173,12 @@ class AblationConfig:
     lookahead_ms: the labels' look-ahead Δt of eq. 3 [ms] for the studies that do not vary it
         (None: estimated from the store's correction-free frames). The residual is executed
         that far ahead (see :mod:`crdagger.runtime.stack`).
+    obs: ``lowdim`` (the task's pose estimates) or ``image`` (also the wrist camera): an image
+        study needs an image base (``crdagger train --method base --obs image``) and stores
+        with the camera's frames; every collection of the study records the camera, and the
+        networks it trains from scratch (retrain, base-quality's bases) take the base's image
+        architecture. Its directory, report and findings rows are kept apart from the low-dim
+        study's (``<study>-<task>-image-<stamp>``, ``reports/ablate-<study>/<task>-image/``).
     description: free text (from the spec file).
     """
 
@@ -199,6 +209,7 @@ class AblationConfig:
     kl_weight: float = 1.0
     strategy: str | None = None
     lookahead_ms: float | None = None
+    obs: str = "lowdim"
     description: str = ""
     spec_file: str | None = field(default=None, compare=False)
 
@@ -231,6 +242,8 @@ class AblationConfig:
             math.isfinite(self.episode_s) and self.episode_s > 0
         ):
             raise SpecError(f"episode_s must be > 0, got {self.episode_s}")
+        if self.obs not in OBS_KINDS:
+            raise SpecError(f"obs must be one of {', '.join(OBS_KINDS)}, got {self.obs!r}")
         if self.strategy not in (None, "zero-label", "whole-episode"):
             raise SpecError(f"strategy must be zero-label or whole-episode, got {self.strategy!r}")
         if self.lookahead_ms is not None and not (
@@ -283,6 +296,7 @@ _TOP = {
     "ray_address": (str,),
     "variants": (list,),
     "cumulative": (bool,),
+    "obs": (str,),
 }
 SECTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     "inputs": {"base": (str,), "demos": (str,), "corrections": (str,)},

@@ -38,10 +38,17 @@ class AblationState(StudyState):
     """``state.json`` of one study (see :class:`~crdagger.studies.state.StudyState`)."""
 
 
-def report_dir(study: str, task: str) -> Path:
-    """Where an ablation's summary, per-seed table and plots go: one directory per study and
-    task, so the same study on another task does not overwrite it."""
-    return workspace.reports_dir() / f"ablate-{study}" / task
+def obs_suffix(obs: str) -> str:
+    """What an image study adds to its directory and report names (a low-dim one: nothing,
+    so the names of the studies recorded before ``obs`` existed stay theirs)."""
+    return "" if obs == "lowdim" else f"-{obs}"
+
+
+def report_dir(study: str, task: str, obs: str = "lowdim") -> Path:
+    """Where an ablation's summary, per-seed table and plots go: one directory per study,
+    task and observation kind, so the same study on another task, or with the wrist camera,
+    does not overwrite it."""
+    return workspace.reports_dir() / f"ablate-{study}" / f"{task}{obs_suffix(obs)}"
 
 
 def arm_evals(state: AblationState) -> list:
@@ -93,10 +100,25 @@ def _states_dir() -> Path:
     return workspace.data_dir() / "ablations"
 
 
-def latest_state(study: str, task: str) -> AblationState | None:
+_STAMP = re.compile(r"\d{8}T\d{12}Z")
+"""A study directory's stamp (:func:`crdagger.workspace.stamp`)."""
+
+
+def _state_dir_name(study: str, task: str, obs: str, stamp: str) -> str:
+    return f"{study}-{task}{obs_suffix(obs)}-{stamp}"
+
+
+def latest_state(study: str, task: str, obs: str = "lowdim") -> AblationState | None:
+    """The latest run of ``study`` on ``task`` with ``obs`` (exactly: not the same study on a
+    task whose name extends ``task``'s, gear-insert-nomesh for gear-insert, nor its image run)."""
     d = _states_dir()
+    prefix = _state_dir_name(study, task, obs, "")
     found = (
-        sorted(p for p in d.glob(f"{study}-{task}-*") if (p / "state.json").is_file())
+        sorted(
+            p
+            for p in d.glob(f"{prefix}*")
+            if _STAMP.fullmatch(p.name[len(prefix) :]) and (p / "state.json").is_file()
+        )
         if d.is_dir()
         else []
     )
@@ -121,6 +143,8 @@ class AblationResult:
     wall_s: float
     cost: Any = None
     """pandas DataFrame: where the jobs' time went (:func:`~crdagger.reports.ablation_summary.study_cost`)."""
+    obs: str = "lowdim"
+    """What the study's policies saw: ``lowdim`` or ``image`` (the wrist camera)."""
 
 
 Event = Callable[[str, str, str], None]
@@ -170,7 +194,7 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
     from crdagger.tracking import step, tags
 
     task = cfg.task
-    state = latest_state(cfg.study, task) if resume else None
+    state = latest_state(cfg.study, task, cfg.obs) if resume else None
     if state is not None:
         # a setting added after the study started counts as its default there
         defaults = {f.name: f.default for f in fields(AblationConfig) if f.default is not MISSING}
@@ -191,11 +215,14 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
                 "",
                 f"no earlier {cfg.study} ablation of {task} to resume; starting a new one",
             )
-        d = _states_dir() / f"{cfg.study}-{task}-{workspace.stamp()}"
+        d = _states_dir() / _state_dir_name(cfg.study, task, cfg.obs, workspace.stamp())
+        # the inputs are checked before the directory is made: a refused study leaves none
+        ctx = resolve_context(cfg, d)
         d.mkdir(parents=True)
         state = AblationState(directory=d, config=cfg.identity())
         state.save()
-    ctx = resolve_context(cfg, state.directory)
+    else:
+        ctx = resolve_context(cfg, state.directory)
     jobs = plan_jobs(cfg, ctx)
     note(
         "plan",
@@ -261,6 +288,7 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
         dict(state.failed),
         time.perf_counter() - t0,
         _cost(state.outputs),
+        obs=cfg.obs,
     )
 
 
@@ -314,7 +342,8 @@ def _level_curve(cfg: AblationConfig, summary, out_dir: Path, files: dict) -> di
         cfg.study,
         summary,
         level_arms(cfg.identity()),
-        title=f"ablation {cfg.study} on {cfg.task}: {cfg.seeds} seed(s), pooled",
+        title=f"ablation {cfg.study} on {cfg.task}"
+        f"{' (wrist camera)' if cfg.obs == 'image' else ''}: {cfg.seeds} seed(s), pooled",
     )
     curve.to_csv(out_dir / "curve.csv", index=False)
     fig.savefig(out_dir / "curve.png", dpi=120)
@@ -348,14 +377,15 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     if per_seed.empty:
         return summary, per_seed, None, {}
 
-    out_dir = report_dir(cfg.study, cfg.task)
+    out_dir = report_dir(cfg.study, cfg.task, cfg.obs)
     out_dir.mkdir(parents=True, exist_ok=True)
     rep = stagewise_success(
         [outputs[j.name]["eval_store"] for j in arms], [outputs[j.name]["arm"] for j in arms]
     )
     fig = rep.figures["stagewise"]
+    seen = " (wrist camera)" if cfg.obs == "image" else ""
     fig.suptitle(
-        f"ablation {cfg.study} on {cfg.task}: {len(set(per_seed['seed']))} seed(s), same test cases for every arm",
+        f"ablation {cfg.study} on {cfg.task}{seen}: {len(set(per_seed['seed']))} seed(s), same test cases for every arm",
         fontsize=11,
     )
     files = rep.save(out_dir)
@@ -367,6 +397,7 @@ def _report(cfg: AblationConfig, jobs: list[Job], outputs: dict, parent, state: 
     meta = {
         "study": cfg.study,
         "task": cfg.task,
+        "obs": cfg.obs,
         "config": cfg.identity(),
         "state": str(state.directory),
         "parent_run_id": parent.run_id,

@@ -47,10 +47,12 @@ def _resolve(x: Any, outputs: dict[str, dict]) -> Any:
     return x
 
 
-def _runtime(cfg: AblationConfig, law: str | None):
+def _runtime(cfg: AblationConfig, law: str | None, obs: str = "lowdim"):
+    """The episodes' runtime: the spec's duration cap, ``law``'s admittance, and ``obs``
+    (``image``: the wrist camera rendered and recorded, an image study's collections)."""
     from crdagger.runtime.episode import RuntimeConfig
 
-    rt = RuntimeConfig(duration_s=cfg.episode_s)
+    rt = RuntimeConfig(duration_s=cfg.episode_s, obs=obs)
     return replace(rt, admittance=replace(rt.admittance, law=law)) if law else rt
 
 
@@ -92,7 +94,7 @@ def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
         episodes=p["episodes"],
         whole_episode=p["whole_episode"],
         seed=p["collect_seed"],
-        runtime=_runtime(cfg, p["law"]),
+        runtime=_runtime(cfg, p["law"], p.get("obs", "lowdim")),
     )
     step.log_policy(run, policy)
     summary, ids = collect_to_store(task, ccfg, store)
@@ -265,6 +267,7 @@ def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
 
 
 def _dagger(job, p, cfg, ctx, run, tracker) -> list:
+    from crdagger.runtime.episode import RuntimeConfig
     from crdagger.studies.dagger import DaggerConfig, run_dagger
 
     dcfg = DaggerConfig(
@@ -279,6 +282,7 @@ def _dagger(job, p, cfg, ctx, run, tracker) -> list:
         options=p["options"],
         fit=_fit(cfg, "compliant-residual", job.seed),
         seed=p["collect_seed"],
+        runtime=RuntimeConfig(obs=p.get("obs", "lowdim")),
     )
 
     # each round's collect and train step is a grandchild run of the study, named after the job

@@ -13,7 +13,7 @@ corrections unless the config names them).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ from crdagger.studies.specs import (
     UPDATE_METHODS,
     UPDATE_VARIANTS,
     AblationConfig,
+    SpecError,
     base_quality_variant,
     budget_variant,
     study_variants,
@@ -597,7 +598,32 @@ PLANNERS: dict[str, Planner] = {
 def plan_jobs(cfg: AblationConfig, ctx: StudyContext) -> list[Job]:
     """Every job of the study (pure: nothing runs, nothing is read)."""
     seeds = [cfg.seed + k for k in range(cfg.seeds)]
-    return _prune(PLANNERS[cfg.study](cfg, ctx, seeds), set(_selected(cfg)))
+    jobs = _prune(PLANNERS[cfg.study](cfg, ctx, seeds), set(_selected(cfg)))
+    return _with_images(jobs) if cfg.obs == "image" else jobs
+
+
+IMAGE_COLLECTING_KINDS = ("collect", "dagger", "dagger-eval")
+"""The job kinds that collect episodes: an image study's record the wrist camera."""
+
+
+def _with_images(jobs: list[Job]) -> list[Job]:
+    """An image study's jobs: every collection records the camera (``obs = "image"``, also
+    the expert's demos and re-demonstrations, which no image base runs in), and every
+    network trained from scratch is the base's image network (its ``model`` holds the base's
+    ``image_shape``: :func:`resolve_context` reads it from the image base). Residuals and
+    finetunes see the frames through the base they start from."""
+    out = []
+    for j in jobs:
+        if "model" in j.params and not j.params["model"].get("image_shape"):
+            raise SpecError(
+                f"job {j.name} of an image study trains a network from scratch, but the base "
+                "architecture it copies has no image_shape: the study base must be an image "
+                "policy (`crdagger train --method base --obs image`)"
+            )
+        if j.kind in IMAGE_COLLECTING_KINDS:
+            j = replace(j, params={**j.params, "obs": "image"})
+        out.append(j)
+    return out
 
 
 def _prune(jobs: list[Job], keep: set[str]) -> list[Job]:
@@ -642,10 +668,60 @@ def _needs(cfg: AblationConfig) -> tuple[bool, bool]:
     return demos, cfg.study in SHARED_STORE_STUDIES and not collect
 
 
+def _check_obs(
+    cfg: AblationConfig,
+    task: str,
+    base: str,
+    image_shape: list[int] | None,
+    stores: list[str | None],
+) -> None:
+    """The study's ``obs`` against what its inputs hold (SpecError naming the fix): an image
+    study needs an image base and stores with the camera's frames at the base's size; a
+    low-dim study refuses an image base (it would render the camera unasked, and the study
+    would be recorded as low-dim)."""
+    from crdagger.data.errors import StoreError
+    from crdagger.data.store import EpisodeStore
+
+    if cfg.obs == "lowdim":
+        if image_shape is not None:
+            raise SpecError(
+                f"the study base {base} is an image policy (it sees the wrist camera): run the "
+                f'study with --obs image (a spec: obs = "image"), or give a low-dim base'
+            )
+        return
+    if image_shape is None:
+        raise SpecError(
+            f"--obs image needs an image base, and {base} is a low-dim policy (its checkpoint "
+            "has no image_shape): collect demos with the camera and train one, `crdagger "
+            f"collect --mode expert --task {task} --episodes 150 --obs image` then `crdagger "
+            f"train --method base --task {task} --obs image`, and pass it with [inputs] base "
+            "or make it the workspace's latest base"
+        )
+    for path in stores:
+        if path is None:
+            continue
+        try:
+            shape = EpisodeStore.open(path).image_shape
+        except StoreError as e:
+            raise SpecError(f"--obs image: {e}") from None
+        if shape is None:
+            raise SpecError(
+                f"--obs image: store {path} has no image stream (it was collected without the "
+                f"camera): collect it again with `crdagger collect ... --obs image`, or let the "
+                "study collect a fresh batch (--episodes N)"
+            )
+        if list(shape) != list(image_shape):
+            raise SpecError(
+                f"--obs image: store {path} holds {tuple(shape)} frames, the base sees "
+                f"{tuple(image_shape)}: collect the store with the base's camera"
+            )
+
+
 def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
-    """Resolve the inputs (default: the workspace's latest); :class:`MissingStepError` names
-    the step to run when one is missing."""
-    from crdagger.policies.checkpoint import read_checkpoint
+    """Resolve the inputs (default: the workspace's latest) and check them against the
+    study's ``obs``; :class:`MissingStepError` names the step to run when one is missing,
+    :class:`SpecError` an input the study cannot use."""
+    from crdagger.policies.checkpoint import CheckpointError, read_checkpoint
 
     task = cfg.task or workspace.default_task()
     hint = f" (or `crdagger pipeline --task {task}`, which makes demos, a base and corrections)"
@@ -677,9 +753,14 @@ def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
         if needs_corr
         else None
     )
+    try:
+        base_config = read_checkpoint(base).model_config
+    except CheckpointError as e:
+        raise SpecError(f"the study base: {e}") from None
+    _check_obs(cfg, task, base, base_config.get("image_shape"), [demos, corr])
     model: dict[str, Any] = {}
     if needs_demos or cfg.study == "base-quality":  # a new network: the base's architecture
-        model = {k: v for k, v in read_checkpoint(base).model_config.items() if k != "obs_dim"}
+        model = {k: v for k, v in base_config.items() if k != "obs_dim"}
     return StudyContext(
         task=task,
         directory=str(directory.resolve()),
