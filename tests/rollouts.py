@@ -20,9 +20,10 @@ def digest_stream(fields: dict[str, np.ndarray]) -> str:
 
 
 def digests(rec) -> dict[str, str]:
-    """One digest per recorded stream and one of the metadata (less its clock reading)."""
+    """One digest per recorded stream and one of the metadata (less its clock readings)."""
     out = {name: digest_stream(fields) for name, fields in sorted(rec.streams.items())}
-    meta = {k: v for k, v in rec.meta.items() if k != "wall_time_s"}  # the only clock reading
+    clocks = ("wall_time_s", "policy_s")  # the episode's wall time, its policy calls' time
+    meta = {k: v for k, v in rec.meta.items() if k not in clocks}
     out["meta"] = hashlib.sha256(
         json.dumps(meta, sort_keys=True, default=repr).encode()
     ).hexdigest()[:16]

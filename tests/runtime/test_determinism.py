@@ -40,7 +40,9 @@ RUNS = {
 
 # Computed on commit 8d4a77a, before the speed work of issue 18; the robot streams of the
 # episodes without a human updated when wrench_contact became wrist - handle there too
-# (only that field changed: every other stream kept its digest).
+# (only that field changed: every other stream kept its digest). The book-flip meta digests
+# changed when each case recorded its books' covers (issue 15: ``case.covers`` in the meta,
+# the only difference); every book-flip stream kept its digest.
 EXPECTED: dict[str, list[dict[str, str]]] = {
     "gear-insert/expert": [
         {
@@ -89,7 +91,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "f475afce435a6971",
             "obs": "c0e1e03fffad587b",
             "robot": "af7b7664578767d4",
-            "meta": "4dc22fb3024784cc",
+            "meta": "e5bfa27ba9f8553f",
         }
     ],
     "book-flip/delta": [
@@ -98,7 +100,7 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
             "human_wrench": "06b37fdfc35c3d8a",
             "obs": "ffc42de1e1b63b28",
             "robot": "0ec0ef24e071b8ea",
-            "meta": "ee4e250a4d96586b",
+            "meta": "1f4a475e5cdee45c",
         }
     ],
     "gear-insert/stack": [

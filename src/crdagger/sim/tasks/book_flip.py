@@ -41,6 +41,19 @@ Why the paper's two failure modes are reachable (and why force fixes them):
   prototype found exactly this for books under ~14 mm; a force-aware push ("until the book
   presses back") makes them stand. Seen and heavier books are past tipping either way.
 
+Covers (what the wrist camera sees, ``--obs image``; paper §5.1: the book flip is tested on
+books the base never saw, so their covers are unseen too). Each case stores its books' covers by
+name (``covers``, bottom first, like the cable's ``rgba``): a base colour, and for some a MuJoCo
+builtin texture (checker, gradient) in a second colour. Training cases draw them from
+``TRAIN_COVERS``, test cases (and the deployment cases drawn from the test distribution) from
+``TEST_COVERS``, a disjoint set: no test cover is ever seen in a demo, also on the seen books.
+The draw is seeded by the case's own seed in a stream of its own (``COVER_STREAM``), so it
+draws nothing from the case sampler: every case keeps the placements, seeds and perception
+biases it had before covers existed, and all methods meet the same covers on the same test
+case. A cover is appearance only: rgba, textures and materials do not enter MuJoCo's dynamics
+(tested: the same case under two covers records bit-identical robot streams). A case recorded
+before covers existed has none stored and wears the old covers (red bottom, blue top).
+
 Observation (``obs_fields``, 29 floats): ``tool_pose9`` (9; measured TCP pose, 0.1 mm / 1 mrad
 noise) and, per book slot (bottom book first; a missing second book is all zeros),
 ``bookK_edge_pose9`` (9; the frame at the centre of the book's near bottom edge, axes of the
@@ -50,6 +63,7 @@ in orientation, per-frame noise 1 mm / 0.5°) and ``bookK_present`` (1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -129,17 +143,72 @@ FAMILIES: dict[str, tuple[tuple[str, ...], ...]] = {
 
 
 @dataclass(frozen=True)
+class Cover:
+    """A book cover: its colour ``rgba`` and a MuJoCo builtin texture ``pattern`` (``plain``:
+    none; ``checker``, ``gradient``) between ``rgba`` and ``rgba2``."""
+
+    rgba: tuple[float, float, float, float]
+    pattern: str = "plain"
+    rgba2: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+
+TRAIN_COVERS: dict[str, Cover] = {
+    "red": Cover((0.7, 0.2, 0.2, 1.0)),
+    "blue": Cover((0.2, 0.3, 0.7, 1.0)),
+    "dark-green": Cover((0.15, 0.4, 0.22, 1.0)),
+    "brown-checker": Cover((0.45, 0.3, 0.18, 1.0), "checker", (0.28, 0.18, 0.1, 1.0)),
+}
+"""The covers of the demo books (the first two: the covers of every case before covers were
+stored, ``DEFAULT_COVERS``)."""
+TEST_COVERS: dict[str, Cover] = {
+    "yellow": Cover((0.9, 0.8, 0.2, 1.0)),
+    "white": Cover((0.9, 0.9, 0.86, 1.0)),
+    "teal-checker": Cover((0.1, 0.6, 0.6, 1.0), "checker", (0.9, 0.9, 0.86, 1.0)),
+    "pink-gradient": Cover((0.95, 0.5, 0.7, 1.0), "gradient", (0.35, 0.1, 0.4, 1.0)),
+}
+"""The covers of the test books: none of them is a demo cover."""
+COVERS: dict[str, Cover] = {**TRAIN_COVERS, **TEST_COVERS}
+DEFAULT_COVERS = ("red", "blue")
+"""Bottom and top book of a case stored without covers (recorded before they existed)."""
+COVER_STREAM = 0xB00C
+"""Seeds the cover draw beside the case's seed, apart from every other draw of the case."""
+
+
+def draw_covers(seed: int, split: str, n: int) -> tuple[str, ...]:
+    """``n`` distinct covers, bottom book first, for a case of ``seed`` and ``split``: test
+    and deployment cases from :data:`TEST_COVERS`, training cases from :data:`TRAIN_COVERS`."""
+    palette = TRAIN_COVERS if split == "train" else TEST_COVERS
+    rng = np.random.default_rng([seed, COVER_STREAM])
+    return tuple(str(c) for c in rng.choice(list(palette), size=n, replace=False))
+
+
+@dataclass(frozen=True)
 class BookCase(Case):
     """Attributes (beyond :class:`Case`): ``books`` (names, bottom first), ``y_m`` (stack centre
-    along the wall), ``start_offset_m`` (TCP start offset from its nominal spot)."""
+    along the wall), ``start_offset_m`` (TCP start offset from its nominal spot), ``covers``
+    (each book's cover, a name in :data:`COVERS`; empty: :data:`DEFAULT_COVERS`)."""
 
     books: tuple[str, ...] = ("A",)
     y_m: float = 0.0
     start_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    covers: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        bad = [c for c in self.covers if c not in COVERS]
+        if bad or (self.covers and len(self.covers) != len(self.books)):
+            raise ValueError(
+                f"covers {list(self.covers)} for books {list(self.books)}: give one per book "
+                f"from {', '.join(COVERS)}"
+            )
 
     @property
     def specs(self) -> list[BookSpec]:
         return [BOOKS[b] for b in self.books]
+
+    @property
+    def book_covers(self) -> list[Cover]:
+        """Each book's :class:`Cover`, bottom first."""
+        return [COVERS[c] for c in (self.covers or DEFAULT_COVERS[: len(self.books)])]
 
 
 @dataclass
@@ -167,6 +236,25 @@ def _book_mesh(name: str, b: BookSpec) -> str:
         ]
     verts = " ".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in v)
     return f'<mesh name="{name}_mesh" vertex="{verts}"/>'
+
+
+def _rgba(x) -> str:
+    return " ".join(f"{v:.3f}" for v in x)
+
+
+def _cover_xml(name: str, cover: Cover) -> tuple[str, str]:
+    """``(asset XML, geom appearance attributes)`` of book ``name``'s cover. A plain cover is
+    the geom's rgba (the scene of a case without covers is then the one it always had); a
+    patterned one a cube texture (mapped on the mesh without texture coordinates) and its
+    material."""
+    if cover.pattern == "plain":
+        return "", f'rgba="{_rgba(cover.rgba)}"'
+    asset = (
+        f'<texture name="{name}_tex" type="cube" builtin="{cover.pattern}" '
+        f'rgb1="{_rgba(cover.rgba[:3])}" rgb2="{_rgba(cover.rgba2[:3])}" width="32" height="32"/>'
+        f'<material name="{name}_mat" texture="{name}_tex"/>'
+    )
+    return asset, f'material="{name}_mat"'
 
 
 def _fork_tool() -> ToolSpec:
@@ -253,59 +341,66 @@ class BookFlipTask(Task):
                     if near
                     else rng.uniform(-0.1, 0.1)
                 )
+                seed = int(rng.integers(2**31))  # drawn in the order it always was
                 out.append(
                     BookCase(
                         index=len(out),
-                        seed=int(rng.integers(2**31)),
+                        seed=seed,
                         split="test",
                         family=family,
                         books=books,
                         y_m=float(y),
                         start_offset_m=_start_offset(rng),
+                        covers=draw_covers(seed, "test", len(books)),
                     )
                 )
         n = self.config.n_test_cases
-        return (
-            out[:n]
-            if n <= len(out)
-            else out
-            + [
-                BookCase(**{**c.__dict__, "index": len(out) + i, "seed": int(rng.integers(2**31))})  # type: ignore[arg-type]
-                for i, c in enumerate(out[: n - len(out)])
-            ]
-        )
+        if n <= len(out):
+            return out[:n]
+        extra = []  # the first cases again, each with a new seed (and so its own covers)
+        for i, c in enumerate(out[: n - len(out)]):
+            seed = int(rng.integers(2**31))
+            covers = draw_covers(seed, "test", len(c.books))  # type: ignore[attr-defined]
+            extra.append(dataclasses.replace(c, index=len(out) + i, seed=seed, covers=covers))
+        return out + extra
 
     def sample_training_case(self, rng: np.random.Generator) -> Case:
         n = int(rng.integers(1, 3))
         books = tuple(str(b) for b in rng.choice(SEEN, size=n, replace=False))
+        seed = int(rng.integers(2**31))  # drawn in the order it always was
         return BookCase(
             index=-1,
-            seed=int(rng.integers(2**31)),
+            seed=seed,
             split="train",
             family="train",
             books=books,
             y_m=float(rng.uniform(-0.15, 0.15)),
             start_offset_m=_start_offset(rng),
+            covers=draw_covers(seed, "train", n),
         )
 
     # -- scene -------------------------------------------------------------------------------
     def scene_spec(self, case: BookCase) -> SceneSpec:
         assets, bodies = [], []
-        colours = ("0.7 0.2 0.2 1", "0.2 0.3 0.7 1")
-        for k, (b, T) in enumerate(zip(case.specs, _stack_poses(case), strict=True)):
+        stack = zip(case.specs, _stack_poses(case), case.book_covers, strict=True)
+        for k, (b, T, cover) in enumerate(stack):
             assets.append(_book_mesh(f"book{k}", b))
+            cover_asset, look = _cover_xml(f"book{k}", cover)
+            assets.append(cover_asset)
             p = T[:3, 3]
             bodies.append(
                 f'<body name="book{k}" pos="{p[0]:.6f} {p[1]:.6f} {p[2]:.6f}">'
                 f'<freejoint name="book{k}_free"/>'
-                f'<geom name="book{k}_geom" type="mesh" mesh="book{k}_mesh" mass="{b.mass_kg}" rgba="{colours[k]}"/>'
+                f'<geom name="book{k}_geom" type="mesh" mesh="book{k}_mesh" mass="{b.mass_kg}" {look}/>'
                 "</body>"
             )
         world = f"""
     <geom name="shelf" type="box" pos="0 0 {Z_SHELF / 2:.6f}" size="0.15 {SHELF_END_Y:.6f} {Z_SHELF / 2:.6f}" rgba="0.55 0.4 0.25 1"/>
     <geom name="wall" type="box" pos="{X_WALL + 0.01:.6f} 0 {Z_SHELF + 0.175:.6f}" size="0.01 {SHELF_END_Y:.6f} 0.175" rgba="0.8 0.8 0.75 1"/>
     {"".join(bodies)}"""
-        return SceneSpec(tool=_fork_tool(), world_xml=world, assets_xml="\n".join(assets))
+        return SceneSpec(
+            tool=_fork_tool(), world_xml=world, assets_xml="\n".join(a for a in assets if a)
+        )
 
     def _resolve_ids(self, physics: TaskPhysics) -> None:
         import mujoco
