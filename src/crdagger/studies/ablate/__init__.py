@@ -19,7 +19,9 @@ starts as soon as its inputs exist; finished jobs are recorded in
 outputs). At the end a summary table, the per-seed table and a stage-wise success plot with
 Wilson intervals go to ``reports/ablate-<study>/<task>/`` and into the parent run's artifacts;
 ``crdagger report ablation <study>`` adds the paired comparison (each arm vs its matched base on
-the same rollouts, :mod:`crdagger.reports.ablation`).
+the same rollouts, :mod:`crdagger.reports.ablation`). An image study (``--obs image``: the wrist
+camera, over an image base) is kept apart: ``<study>-<task>-image-<stamp>``, its own resume and
+``reports/ablate-<study>/<task>-image/``.
 
 The studies (variants; what is shared; what differs):
 
