@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -40,7 +41,12 @@ def ablate(
         str | None,
         typer.Option(help="local (process pool, inline with one worker) | ray [default: local]."),
     ] = None,
-    workers: Annotated[int | None, typer.Option(help="Concurrent child runs [default: 1].")] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            help="Concurrent child runs, one torch thread each [default: the spec's, else 2: one per core of a 2-core machine; results do not depend on it]."
+        ),
+    ] = None,
     ray_address: Annotated[
         str | None,
         typer.Option(
@@ -103,6 +109,9 @@ def ablate(
             fail("give an ablation NAME or --spec experiments/<study>.toml")
         else:
             cfg = AblationConfig(study=name, **{k: v for k, v in over.items() if v is not None})
+        if workers is None and not _spec_sets(spec, "workers"):
+            # Child runs train with one thread each, so one at a time leaves a core idle.
+            cfg = replace(cfg, workers=DEFAULT_WORKERS)
     except SpecError as e:
         fail(str(e))
     if cfg.obs == "image":
@@ -146,6 +155,19 @@ def ablate(
             f"{len(res.failed)} child run(s) failed or were skipped ({', '.join(res.failed)}); rerun with --resume to retry them",
             code=1,
         )
+
+
+DEFAULT_WORKERS = 2
+"""Concurrent child runs when neither the option nor the spec says (as ``crdagger eval``)."""
+
+
+def _spec_sets(spec: Path | None, key: str) -> bool:
+    import tomllib
+
+    if spec is None:
+        return False
+    with open(spec, "rb") as f:
+        return key in tomllib.load(f)
 
 
 def _print_summary(res) -> None:

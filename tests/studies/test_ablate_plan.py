@@ -291,3 +291,33 @@ def test_epochs_left_open_come_from_the_task():
         AblationConfig(study="update-method", task="book-flip", retrain_epochs=7)
     )
     assert (mine.residual_epochs, mine.retrain_epochs) == (40, 7)  # a spec or flag wins
+
+
+def test_cli_runs_two_child_runs_at_once_unless_the_option_or_the_spec_says(tmp_path, monkeypatch):
+    """The CLI's default (2, one per core: each child trains on one thread); the library's
+    AblationConfig stays 1 (inline)."""
+    import crdagger.studies.ablate as ablate_mod
+    from crdagger.cli.main import app
+    from crdagger.studies.specs import SpecError
+
+    seen = []
+
+    def capture(cfg, *a, **k):  # only the CLI's resolution is under test here
+        seen.append(cfg.workers)
+        raise SpecError("stop here")
+
+    monkeypatch.setattr(ablate_mod, "run_ablation", capture)
+    spec = tmp_path / "one.toml"
+    spec.write_text('study = "sampling"\nworkers = 1\n')
+    plain_spec = tmp_path / "plain.toml"
+    plain_spec.write_text('study = "sampling"\n')
+    for args in (
+        ["ablate", "sampling", "--no-track"],
+        ["ablate", "sampling", "--workers", "3", "--no-track"],
+        ["ablate", "--spec", str(spec), "--no-track"],
+        ["ablate", "--spec", str(plain_spec), "--no-track"],
+    ):
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code == 2 and "stop here" in plain(r.output), r.output
+    assert seen == [2, 3, 1, 2]
+    assert AblationConfig(study="sampling").workers == 1
