@@ -1,0 +1,102 @@
+"""An image study end to end in a tiny configuration (issue 15): two rendered gear demos, a
+tiny image base, then ``update-method --obs image`` with the compliant residual and retrain:
+the shared batch is collected with the camera, its labelled copy keeps the frames, the
+residual trains through the base's frozen encoder, retrain builds an image network, and the
+study's directory and report are the image study's own. Real MuJoCo rendering; skipped only
+where no offscreen GL context can be created."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from crdagger.studies.ablate import run_ablation
+from crdagger.studies.specs import AblationConfig
+from crdagger.tracking import get_tracker
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def image_home(tmp_path, monkeypatch):
+    import torch
+
+    from crdagger import workspace
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.runtime.episode import RuntimeConfig
+    from crdagger.sim.camera import get_renderer
+    from crdagger.sim.tasks import get_task
+    from crdagger.training.fit import FitConfig
+    from crdagger.training.methods import TrainRequest, train
+
+    try:
+        get_renderer()
+    except RuntimeError as e:
+        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
+    monkeypatch.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        task = get_task("gear-insert")
+        demos = workspace.new_store_path(task.name, "demos")
+        collect_to_store(
+            task,
+            CollectConfig(mode="expert", episodes=2, runtime=RuntimeConfig(obs="image")),
+            demos,
+        )
+        base = workspace.new_model_dir(task.name, "base")
+        tiny = {"down_dims": (16, 32), "encoder_hidden": (32,), "embed_dim": 16}
+        train(
+            TrainRequest(
+                method="base",
+                task=task.name,
+                data=(demos,),
+                out_dir=base,
+                model={**tiny, "image_shape": (96, 96, 3)},
+                fit=FitConfig(epochs=1, max_steps=2, batch_size=8, warmup_steps=1),
+            )
+        )
+    finally:
+        torch.set_num_threads(threads)
+    return tmp_path
+
+
+def test_an_image_update_method_study_runs_on_frames_and_is_kept_apart(image_home):
+    from crdagger.data.store import EpisodeStore
+
+    cfg = AblationConfig(
+        study="update-method",
+        task="gear-insert",
+        obs="image",
+        variants=["compliant-residual", "retrain"],
+        episodes=1,
+        eval_episodes=1,
+        episode_s=2.0,
+        residual_epochs=1,
+        retrain_epochs=1,
+        max_steps=2,
+        batch_size=8,
+        strategy="zero-label",
+    )
+    res = run_ablation(cfg, get_tracker(no_track=True))
+    assert not res.failed, res.failed
+    assert res.obs == "image" and "-image-" in res.directory.name
+    stores = res.directory / "stores"
+    for name in ("collect-shared", "labels-zero-label"):
+        assert EpisodeStore.open(stores / f"{name}.zarr").image_shape == (96, 96, 3), name
+    from crdagger.policies.checkpoint import read_checkpoint
+
+    retrained = read_checkpoint(res.directory / "models" / "retrain-s0").model_config
+    assert retrained["image_shape"] == [96, 96, 3]
+    assert res.report_dir.name == "gear-insert-image"
+    meta = json.loads((res.report_dir / "ablation.json").read_text())
+    assert meta["obs"] == "image" and meta["config"]["obs"] == "image"
+    arms = set(res.summary["arm"])
+    assert {"base", "compliant-residual", "retrain"} <= arms
+    from crdagger.studies.ablate import AblationState
+
+    outputs = AblationState.load(res.directory).outputs
+    for job in ("base-s0", "compliant-residual-s0", "retrain-s0"):  # evaluated on frames
+        assert EpisodeStore.open(outputs[job]["eval_store"]).image_shape == (96, 96, 3), job
