@@ -348,6 +348,12 @@ def ablation_cmd(
             "(default: the latest). Repeat to pool runs that hold other seeds.",
         ),
     ] = None,
+    obs: Annotated[
+        str,
+        typer.Option(
+            "--obs", help="lowdim | image: which study's latest run (image: the wrist-camera one)."
+        ),
+    ] = "lowdim",
     out: Out = None,
     json: Json = False,
     no_track: NoTrack = False,
@@ -380,9 +386,16 @@ def ablation_cmd(
         t = tasks.pop() or _task(task)
     else:
         t = _task(task)
-        latest = latest_state(study, t)
+        from crdagger.runtime.episode import OBS_KINDS
+
+        if obs not in OBS_KINDS:
+            fail(f"--obs must be one of {', '.join(OBS_KINDS)}, got {obs!r}")
+        latest = latest_state(study, t, obs)
         if latest is None:
-            fail(f"no {study} ablation on {t} yet: run `crdagger ablate {study} --task {t}` first")
+            flag = "" if obs == "lowdim" else f" --obs {obs}"
+            fail(
+                f"no {study}{flag} ablation on {t} yet: run `crdagger ablate {study} --task {t}{flag}` first"
+            )
         states = [latest]
     arms = [a for st in states for a in arm_evals(st)]  # paired_comparison refuses duplicates
     if not arms:

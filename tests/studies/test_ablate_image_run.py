@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from textutil import plain
 
 from crdagger.studies.ablate import run_ablation
 from crdagger.studies.specs import AblationConfig
@@ -100,3 +101,17 @@ def test_an_image_update_method_study_runs_on_frames_and_is_kept_apart(image_hom
     outputs = AblationState.load(res.directory).outputs
     for job in ("base-s0", "compliant-residual-s0", "retrain-s0"):  # evaluated on frames
         assert EpisodeStore.open(outputs[job]["eval_store"]).image_shape == (96, 96, 3), job
+
+    # `report ablation` finds the image study with --obs image, and says how to make a low-dim one
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+
+    got = CliRunner().invoke(
+        app, ["report", "ablation", "update-method", "--obs", "image", "--json", "--no-track"]
+    )
+    assert got.exit_code == 0, got.output
+    assert json.loads(got.output)["out"] == str(res.report_dir / "paired")
+    low = CliRunner().invoke(app, ["report", "ablation", "update-method", "--no-track"])
+    assert low.exit_code == 2
+    assert "run `crdagger ablate update-method --task gear-insert` first" in plain(low.output)
