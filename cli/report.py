@@ -378,6 +378,12 @@ def ablation_cmd(
             if st.config.get("study") != study:
                 fail(f"{d} is a {st.config.get('study')} ablation, not {study}")
             states.append(st)
+        kinds = {st.config.get("obs", "lowdim") for st in states}
+        if len(kinds) > 1:
+            fail(
+                "the --study-dir runs mix low-dim and wrist-camera (--obs image) studies: "
+                "pool runs of one kind"
+            )
         tasks = {st.config.get("task") for st in states}
         if len(tasks) > 1:
             fail(
@@ -401,7 +407,7 @@ def ablation_cmd(
     if not arms:
         fail(
             f"the {study} ablation in {states[0].directory} has no evaluated arm yet: run "
-            f"`crdagger ablate {study} --task {t} --resume`"
+            f"`crdagger ablate {study} --task {t}{'' if obs == 'lowdim' else f' --obs {obs}'} --resume`"
         )
     rep = _build(
         paired_comparison,

@@ -151,8 +151,10 @@ def train(
                 fail(
                     f"--no-base-action is a residual option; --method {method} has no base action input"
                 )
-            if obs not in ("lowdim", "image"):
-                fail(f"--obs must be lowdim or image, got {obs!r}")
+            from crdagger.runtime.episode import OBS_KINDS
+
+            if obs not in OBS_KINDS:
+                fail(f"--obs must be one of {', '.join(OBS_KINDS)}, got {obs!r}")
             if obs == "image" and method not in ("base", "retrain"):
                 fail(
                     f"--obs image builds a new base network: use it with --method base or retrain, not {method} (a residual or finetune over an image base sees the images through it)"

@@ -42,14 +42,23 @@ def main(study_dir: str) -> None:
         base_dir = read_checkpoint(model_dir).raw["base_checkpoint"]
         if base_dir not in samples:
             base = BasePolicy.load(base_dir, expect_task=store.task)
-            data = build_residual_data([store], base, ResidualDataConfig(use_force=True), store.task)
+            data = build_residual_data(
+                [store], base, ResidualDataConfig(use_force=True), store.task
+            )
             idx = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))[:4000]
-            samples[base_dir] = (data.embedding[idx], data.poses[idx], data.wrench[idx], data.actions[idx])
+            samples[base_dir] = (
+                data.embedding[idx],
+                data.poses[idx],
+                data.wrench[idx],
+                data.actions[idx],
+            )
         E, P, W, A = samples[base_dir]
         model = load_policy(model_dir)
         y = model.predict(E, P, W)
         zeroed = model.predict(E, P, torch.zeros_like(W))
-        shuffled = model.predict(E, P, W[torch.randperm(len(W), generator=torch.Generator().manual_seed(1))])
+        shuffled = model.predict(
+            E, P, W[torch.randperm(len(W), generator=torch.Generator().manual_seed(1))]
+        )
         by_zero, by_shuffle = (_moved(y, other) for other in (zeroed, shuffled))
         contact = W[:, -1, :3].norm(dim=-1) > CONTACT_N
         for name, m in (("in contact", contact), ("in the air", ~contact)):

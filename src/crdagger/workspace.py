@@ -119,6 +119,11 @@ def latest_model(task: str, method: str) -> Path:
     return _latest("models", task, method, f"no {method} model for task {task!r}")
 
 
+def complete_models(task: str, method: str) -> list[Path]:
+    """Every complete checkpoint directory of ``method`` for ``task``, newest first."""
+    return [p for _, _, p in reversed(_entries("models", task, method)) if is_complete(p)]
+
+
 def default_task() -> str:
     """The task of the most recent complete store or model, else ``DEFAULT_TASK``."""
     found = _entries("stores", None, None) + _entries("models", None, None)

@@ -90,30 +90,28 @@ def test_study_cost_splits_each_job_and_adds_up():
     from crdagger.reports.ablation_summary import study_cost
 
     outputs = {
-        "collect": {
-            "store": "s",
-            "episodes": 4,
-            "rollouts_s": 10.0,
-            "policy_s": 4.0,
-            "wall_s": 11.0,
-        },
+        "collect": {"episodes": 4, "collect_s": 10.0, "collect_policy_s": 4.0, "wall_s": 11.0},
         "labels": {"store": "l", "labels_s": 2.0, "wall_s": 2.5},
-        "arm": {
-            "eval_store": "e",
-            "train_s": 30.0,
-            "rollouts_s": 6.0,
-            "policy_s": 5.0,
-            "wall_s": 37.0,
+        "arm": {"train_s": 30.0, "eval_s": 6.0, "eval_policy_s": 5.0, "wall_s": 37.0},
+        # DAgger rounds (collect + train each) then the final evaluation, in one job
+        "dagger": {
+            "collect_s": 8.0,
+            "collect_policy_s": 1.0,
+            "train_s": 20.0,
+            "eval_s": 4.0,
+            "eval_policy_s": 2.0,
+            "wall_s": 33.0,
         },
         "old": {"eval_store": "e2", "wall_s": 3.0},  # a job run before the split was recorded
     }
     cost = study_cost(outputs).set_index("part")
     s = cost["seconds"]
-    assert s["training"] == 30.0
-    assert s["evaluation: simulation"] == 1.0 and s["evaluation: policy inference"] == 5.0
-    assert s["collection: simulation and human"] == 6.0 and s["collection: policy inference"] == 4.0
+    assert s["training"] == 50.0
+    assert s["evaluation: simulation"] == 3.0 and s["evaluation: policy inference"] == 7.0
+    assert s["collection: simulation and human"] == 13.0
+    assert s["collection: policy inference"] == 5.0
     assert s["labels (decomposition)"] == 2.0
-    assert s["tracking and set-up"] == pytest.approx(1.0 + 0.5 + 1.0)
+    assert s["tracking and set-up"] == pytest.approx(1.0 + 0.5 + 1.0 + 1.0)
     assert s["unsplit (jobs run before the split was recorded)"] == 3.0
-    assert s["total"] == 53.5 and s.drop("total").sum() == pytest.approx(53.5)
+    assert s["total"] == 86.5 and s.drop("total").sum() == pytest.approx(86.5)
     assert cost.loc["total", "share"] == 1.0

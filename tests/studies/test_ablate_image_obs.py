@@ -166,6 +166,23 @@ def test_a_lowdim_study_refuses_an_image_base(workspace):
         _run(cfg)
 
 
+def test_each_study_takes_the_newest_base_of_its_own_kind(workspace):
+    """Training an image base does not hide the low-dim one from low-dim studies (and back)."""
+    from crdagger import workspace as ws
+    from crdagger.studies.ablate.plans import _latest_base
+
+    lowdim = _checkpoint(ws.new_model_dir("gear-insert", "base"), None)
+    assert _latest_base("gear-insert", "image") == lowdim  # none of its kind: the newest
+    image = _checkpoint(ws.new_model_dir("gear-insert", "base"), SHAPE)
+    assert ws.latest_model("gear-insert", "base") == image
+    assert _latest_base("gear-insert", "lowdim") == lowdim
+    assert _latest_base("gear-insert", "image") == image
+    corr = _store(workspace / "corr.zarr", None)
+    cfg = AblationConfig(study="sampling", task="gear-insert", corrections=str(corr))
+    ctx = ablate.resolve_context(cfg, workspace / "study")
+    assert ctx.base == str(lowdim.resolve())
+
+
 def test_an_image_study_refuses_stores_without_frames_or_at_another_size(workspace):
     base = _checkpoint(workspace / "image-base", SHAPE)
     no_frames = _store(workspace / "corr.zarr", None)

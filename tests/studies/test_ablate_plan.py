@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -39,6 +40,19 @@ def test_every_study_has_a_spec_and_a_quick_spec_that_parse():
             cfg = load_spec(p)
             assert cfg.study == study, p
             check_graph(plan_jobs(cfg, ctx(task=cfg.task, corrections=None)))
+
+
+def test_every_study_spec_under_experiments_parses_plans_and_is_listed():
+    listed = (EXPERIMENTS / "README.md").read_text()
+    specs = [p for p in sorted(EXPERIMENTS.glob("*.toml")) if not p.name.startswith("pipeline")]
+    assert len(specs) > len(STUDIES)  # the variants beside one spec per study
+    for p in specs:
+        cfg = load_spec(p)
+        c = ctx(task=cfg.task, corrections=None)
+        if cfg.obs == "image":  # the image base's architecture, as resolve_context reads it
+            c = replace(c, base_model={"image_shape": [96, 96, 3]})
+        check_graph(plan_jobs(cfg, c))
+        assert f"`{p.name}`" in listed, f"{p.name} is not in experiments/README.md"
 
 
 @pytest.mark.parametrize("study", STUDIES)

@@ -328,6 +328,12 @@ def test_multi_batch_evaluates_every_round(home):
     outputs = json.loads((res.directory / "state.json").read_text())["outputs"]
     models = outputs["dagger-s0"]["models"]
     assert len(models) == 2 and models[0] != models[1]
+    # the rounds' collection and training are in the cost split, not in "tracking and set-up"
+    for k in ("collect_s", "collect_policy_s", "train_s"):
+        assert outputs["dagger-s0"][k] > 0, k
+    cost = res.cost.set_index("part")["seconds"]
+    assert cost["training"] > cost["tracking and set-up"] >= 0
+    assert "unsplit (jobs run before the split was recorded)" not in cost.index
 
 
 def test_tracking_collects_under_each_law_with_matched_bases(home):

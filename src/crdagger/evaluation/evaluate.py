@@ -63,7 +63,8 @@ class EvalResult:
     case_index: list[int]
     wall_s: float = 0.0
     policy_s: float = 0.0
-    """Of ``wall_s``, the time spent asking the policies (the rest: simulation, stores)."""
+    """Time spent asking the policies, summed over the episodes: with one worker the part of
+    ``wall_s`` that is not simulation or stores; with several, summed over their processes."""
 
     def table(self) -> pd.DataFrame:
         return stagewise_table(self.results, self.stages, self.label)

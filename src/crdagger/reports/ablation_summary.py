@@ -110,31 +110,30 @@ def study_cost(outputs: Mapping[str, Mapping[str, Any]]) -> pd.DataFrame:
     """Where the time of a study's jobs went: one row per part of :data:`COST_PARTS` with
     ``seconds`` and ``share`` of the jobs' summed wall time (``total`` last).
 
-    ``outputs``: the jobs' recorded outputs (``state.json``). Rollouts (``rollouts_s``) are
-    split into policy inference (``policy_s``, timed around every policy call of the lockstep
-    loop) and the rest (physics, controller, simulated human, stores); ``train_s`` is a
-    training call, ``labels_s`` a decomposition; what a job's ``wall_s`` holds beyond them is
-    tracking (MLflow runs, artefacts) and loading. Jobs are summed, so with several workers the
-    total exceeds the study's wall time."""
+    ``outputs``: the jobs' recorded outputs (``state.json``), each with its ``wall_s`` and the
+    parts it measured: ``train_s`` (training calls), ``eval_s`` / ``collect_s`` (evaluation and
+    collection rollouts, store writes included) with ``eval_policy_s`` / ``collect_policy_s``
+    of them spent asking the policies (timed around every policy call of the lockstep loop),
+    ``labels_s`` (a decomposition). What a job's wall time holds beyond its parts is tracking
+    (MLflow runs, artefacts) and loading. Jobs are summed, so with several workers the total
+    exceeds the study's wall time."""
     secs = dict.fromkeys(COST_PARTS, 0.0)
     total = 0.0
+    parts = ("train_s", "eval_s", "collect_s", "labels_s")
     for out in outputs.values():
         wall = float(out.get("wall_s", 0.0))
         total += wall
-        known = ("rollouts_s", "train_s", "labels_s")
-        if not any(k in out for k in known):
+        got = {k: float(out.get(k, 0.0)) for k in (*parts, "eval_policy_s", "collect_policy_s")}
+        if not any(k in out for k in parts):
             secs[COST_PARTS[-1]] += wall
             continue
-        rollouts, policy = float(out.get("rollouts_s", 0.0)), float(out.get("policy_s", 0.0))
-        kind = "evaluation" if "eval_store" in out else "collection"
-        sim = "evaluation: simulation" if kind == "evaluation" else COST_PARTS[3]
-        secs[sim] += rollouts - policy
-        secs[f"{kind}: policy inference"] += policy
-        secs["training"] += float(out.get("train_s", 0.0))
-        secs["labels (decomposition)"] += float(out.get("labels_s", 0.0))
-        secs["tracking and set-up"] += (
-            wall - rollouts - sum(float(out.get(k, 0.0)) for k in known[1:])
-        )
+        secs["training"] += got["train_s"]
+        secs["evaluation: simulation"] += got["eval_s"] - got["eval_policy_s"]
+        secs["evaluation: policy inference"] += got["eval_policy_s"]
+        secs["collection: simulation and human"] += got["collect_s"] - got["collect_policy_s"]
+        secs["collection: policy inference"] += got["collect_policy_s"]
+        secs["labels (decomposition)"] += got["labels_s"]
+        secs["tracking and set-up"] += wall - sum(got[k] for k in parts)
     rows = [{"part": k, "seconds": v} for k, v in secs.items() if v > 0 or k != COST_PARTS[-1]]
     rows.append({"part": "total", "seconds": total})
     df = pd.DataFrame(rows)

@@ -12,6 +12,7 @@ forgetting can happen. Every round's store and model are kept either way.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +83,10 @@ class RoundResult:
     model: Path
     collect_success: float
     corrections: int
+    collect_s: float = 0.0
+    """The round's collection: its wall time, and of it the time asking the policies."""
+    collect_policy_s: float = 0.0
+    train_s: float = 0.0
 
 
 def run_dagger(
@@ -165,15 +170,28 @@ def run_dagger(
         def fit(run, req=req):
             read_stores(run, req.data, context="training")
             log_policy(run, req.base, req.init_residual)
+            t0 = time.perf_counter()
             res = train(req, [FitMetrics(run)])
+            res_s = time.perf_counter() - t0
             log_train(run, res)
-            return res
+            return res_s
 
         params = {"round": r, "data": [str(p) for p in data]}
         if req.init_residual is not None:
             params["init_residual"] = str(req.init_residual)
-        step("train", r, params, fit)
+        train_s = step("train", r, params, fit)
         residual = out
         k = summary.rates()[task.stages[-1]][0]
-        results.append(RoundResult(r, store, out, k / n, sum(summary.corrections)))
+        results.append(
+            RoundResult(
+                r,
+                store,
+                out,
+                k / n,
+                sum(summary.corrections),
+                summary.wall_s,
+                summary.policy_s,
+                train_s,
+            )
+        )
     return results

@@ -53,6 +53,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from crdagger.runtime.episode import OBS_KINDS  # what a study's policies may see
+
 STUDIES: tuple[str, ...] = (
     "sampling",
     "decomposition",
@@ -67,9 +69,6 @@ STUDIES: tuple[str, ...] = (
     "base-quality",
 )
 EXECUTORS = ("local", "ray")
-OBS_KINDS = ("lowdim", "image")
-"""What a study's policies see (``crdagger collect/train --obs``): the task's pose estimates, or
-also the wrist camera's frames."""
 
 # The variants of each study, by name (what a spec's ``variants`` may list; the planners in
 # :mod:`crdagger.studies.ablate.plans` say what each one runs).

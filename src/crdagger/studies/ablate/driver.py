@@ -213,7 +213,9 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
             note(
                 "plan",
                 "",
-                f"no earlier {cfg.study} ablation of {task} to resume; starting a new one",
+                f"no earlier {cfg.study} ablation of {task}"
+                f"{' with --obs ' + cfg.obs if cfg.obs != 'lowdim' else ''} to resume; "
+                "starting a new one",
             )
         d = _states_dir() / _state_dir_name(cfg.study, task, cfg.obs, workspace.stamp())
         # the inputs are checked before the directory is made: a refused study leaves none

@@ -106,8 +106,8 @@ def _job_collect(job, p, cfg, ctx, run, tracker) -> dict:
         "episodes": len(ids),
         "success": success,
         "corrections": int(sum(summary.corrections)),
-        "rollouts_s": summary.wall_s,
-        "policy_s": summary.policy_s,
+        "collect_s": summary.wall_s,
+        "collect_policy_s": summary.policy_s,
     }
 
 
@@ -189,8 +189,8 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
         "stages": {r["stage"]: [int(r["success"]), int(r["n"])] for r in tab.to_dict("records")},
         "success": res.success_rate(),
         "n": len(res.results),
-        "rollouts_s": res.wall_s,
-        "policy_s": res.policy_s,
+        "eval_s": res.wall_s,
+        "eval_policy_s": res.policy_s,
     }
 
 
@@ -267,7 +267,6 @@ def _job_eval(job, p, cfg, ctx, run, tracker) -> dict:
 
 
 def _dagger(job, p, cfg, ctx, run, tracker) -> list:
-    from crdagger.runtime.episode import RuntimeConfig
     from crdagger.studies.dagger import DaggerConfig, run_dagger
 
     dcfg = DaggerConfig(
@@ -282,7 +281,7 @@ def _dagger(job, p, cfg, ctx, run, tracker) -> list:
         options=p["options"],
         fit=_fit(cfg, "compliant-residual", job.seed),
         seed=p["collect_seed"],
-        runtime=RuntimeConfig(obs=p.get("obs", "lowdim")),
+        runtime=_runtime(cfg, None, p.get("obs", "lowdim")),
     )
 
     # each round's collect and train step is a grandchild run of the study, named after the job
@@ -301,12 +300,22 @@ def _dagger(job, p, cfg, ctx, run, tracker) -> list:
     return results
 
 
+def _rounds_cost(results) -> dict:
+    """The rounds' collection and training time, in the keys of the study's cost split."""
+    return {
+        "collect_s": sum(r.collect_s for r in results),
+        "collect_policy_s": sum(r.collect_policy_s for r in results),
+        "train_s": sum(r.train_s for r in results),
+    }
+
+
 def _job_dagger(job, p, cfg, ctx, run, tracker) -> dict:
     results = _dagger(job, p, cfg, ctx, run, tracker)
     return {
         "models": [str(r.model) for r in results],
         "stores": [str(r.store) for r in results],
         "collect_success": [r.collect_success for r in results],
+        **_rounds_cost(results),
     }
 
 
@@ -320,6 +329,7 @@ def _job_dagger_eval(job, p, cfg, ctx, run, tracker) -> dict:
         "model": str(results[-1].model),
         "models": [str(r.model) for r in results],
         "collect_success": [r.collect_success for r in results],
+        **_rounds_cost(results),
     }
 
 

@@ -668,6 +668,23 @@ def _needs(cfg: AblationConfig) -> tuple[bool, bool]:
     return demos, cfg.study in SHARED_STORE_STUDIES and not collect
 
 
+def _latest_base(task: str, obs: str) -> Path:
+    """The workspace's newest base that sees what the study's policies see (``obs``): an
+    image study takes the newest image base, a low-dim one the newest low-dim base, so
+    training one kind does not hide the other. None of that kind: the newest base of any
+    kind (``_check_obs`` then says what is wrong with it and how to make the right one)."""
+    from crdagger.policies.checkpoint import read_checkpoint
+
+    for p in workspace.complete_models(task, "base"):
+        try:
+            image = read_checkpoint(p).model_config.get("image_shape") is not None
+        except (OSError, ValueError):
+            continue  # unreadable: not a candidate (an explicit [inputs] base gets the error)
+        if image == (obs == "image"):
+            return p
+    return workspace.latest_model(task, "base")
+
+
 def _check_obs(
     cfg: AblationConfig,
     task: str,
@@ -686,7 +703,9 @@ def _check_obs(
         if image_shape is not None:
             raise SpecError(
                 f"the study base {base} is an image policy (it sees the wrist camera): run the "
-                f'study with --obs image (a spec: obs = "image"), or give a low-dim base'
+                f'study with --obs image (a spec: obs = "image"), or give a low-dim base (a '
+                f"spec's [inputs] base; by default the study takes the workspace's newest "
+                f"low-dim base, and {task} has none: `crdagger train --method base --task {task}`)"
             )
         return
     if image_shape is None:
@@ -694,8 +713,8 @@ def _check_obs(
             f"--obs image needs an image base, and {base} is a low-dim policy (its checkpoint "
             "has no image_shape): collect demos with the camera and train one, `crdagger "
             f"collect --mode expert --task {task} --episodes 150 --obs image` then `crdagger "
-            f"train --method base --task {task} --obs image`, and pass it with [inputs] base "
-            "or make it the workspace's latest base"
+            f"train --method base --task {task} --obs image` (the study takes the workspace's "
+            "newest image base), or give one with [inputs] base"
         )
     for path in stores:
         if path is None:
@@ -737,7 +756,7 @@ def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
             raise workspace.MissingStepError(f"{what} {path} does not exist{hint}")
         return str(path)
 
-    base = existing(cfg.base, "base checkpoint", lambda: workspace.latest_model(task, "base"))
+    base = existing(cfg.base, "base checkpoint", lambda: _latest_base(task, cfg.obs))
     needs_demos, needs_corr = _needs(cfg)
     demos = (
         existing(cfg.demos, "demos store", lambda: workspace.latest_store(task, "demos"))
