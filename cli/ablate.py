@@ -175,7 +175,19 @@ def _print_summary(res) -> None:
 
     if res.summary.empty:
         console.print("no arm finished: nothing to summarise")
-        return
+    else:
+        _print_arms(res)
+    cost = Table(title="where the jobs' time went (summed over jobs)")
+    for c in ("part", "seconds", "share"):
+        cost.add_column(c, justify="left" if c == "part" else "right")
+    for r in res.cost.to_dict("records"):
+        cost.add_row(r["part"], f"{r['seconds']:.0f}", f"{r['share']:.0%}")
+    console.print(cost)
+
+
+def _print_arms(res) -> None:
+    from rich.table import Table
+
     seen = " (wrist camera)" if res.obs == "image" else ""
     tab = Table(
         title=f"ablation {res.study} on {res.task}{seen}: final-stage success (Wilson 95% CI)"
@@ -192,12 +204,6 @@ def _print_summary(res) -> None:
             vs,
         )
     console.print(tab)
-    cost = Table(title="where the jobs' time went (summed over jobs)")
-    for c in ("part", "seconds", "share"):
-        cost.add_column(c, justify="left" if c == "part" else "right")
-    for r in res.cost.to_dict("records"):
-        cost.add_row(r["part"], f"{r['seconds']:.0f}", f"{r['share']:.0%}")
-    console.print(cost)
     console.print(
         f"report: {res.report_dir}   MLflow parent run: {res.parent_run_id}   ({res.wall_s:.0f} s; {len(res.ran)} ran, {len(res.reused)} reused)"
     )

@@ -107,16 +107,23 @@ def test_an_unknown_or_miscounted_cover_is_refused_naming_the_valid_ones():
         BookCase(index=0, seed=0, split="test", books=("A", "D"), covers=("yellow",))
 
 
-def test_a_cover_changes_no_physics_and_a_rendered_frame_does(book, gl):
+def _covered(book):
     plain = dataclasses.replace(book.test_case(10), covers=("red", "white"))
-    textured = dataclasses.replace(plain, covers=("teal-checker", "pink-gradient"))
+    return plain, dataclasses.replace(plain, covers=("teal-checker", "pink-gradient"))
+
+
+def test_a_cover_changes_no_physics(book):  # no GL needed: the physics half holds everywhere
     runs = []
-    for case in (plain, textured):
+    for case in _covered(book):
         expert = book.expert(case, np.random.default_rng(1))
         rec = run_episode(book, case, expert, seed=3, config=RuntimeConfig(duration_s=0.5))
         runs.append({k: v for k, v in digests(rec).items() if k != "meta"})
     assert runs[0] == runs[1]  # every recorded stream, bit for bit
     assert "robot" in runs[0]
+
+
+def test_a_cover_changes_a_rendered_frame(book, gl):
+    plain, textured = _covered(book)
     a, b = _frame(book, plain), _frame(book, textured)
     assert a.shape == b.shape == (96, 96, 3)
     changed = np.abs(a - b).max(axis=2) > 20
