@@ -135,6 +135,8 @@ class Recorded:
     difference: float | None = None
     ci: tuple[float, float] | None = None
     note: str = ""
+    reproduces: str | None = None
+    """The verdict where the CI's side of 0 is not the rule (base-quality's: recorded)."""
 
     def text(self) -> str:
         (k, n), (k0, n0) = self.arm, self.reference
@@ -473,16 +475,7 @@ def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "reproduces": "not run",
         }
         rec = f.recorded.get(task) if obs == "lowdim" else None  # recorded: low-dim studies
-        row["recorded"] = (
-            None
-            if rec is None
-            else {
-                "text": rec.text(),
-                "source": rec.source,
-                "reproduces": verdict(f.direction, *rec.ci) if rec.ci else "no CI recorded",
-                "note": rec.note,
-            }
-        )
+        row["recorded"] = _recorded_cell(rec, f.direction)
         found = _pick(sources, [r for r in runs if (r.task, r.obs) == (task, obs)])
         if found is not None:
             s, run, (arm, ref) = found
@@ -515,11 +508,19 @@ def _regenerate(study: str, task: str, run: StudyRun, against: str | None) -> st
     )
 
 
+def _recorded_cell(rec: Recorded | None, direction: str) -> dict[str, Any] | None:
+    if rec is None:
+        return None
+    found = rec.reproduces or (verdict(direction, *rec.ci) if rec.ci else "no CI recorded")
+    return {"text": rec.text(), "source": rec.source, "reproduces": found, "note": rec.note}
+
+
 def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
     claim, paper = LEVEL_FINDINGS[study]
     done = [r for r in runs if r.study == study and r.levels]
+    recorded = RECORDED.get(study, {})
     rows = []
-    for task, obs in _views(done) or [("gear-insert", "lowdim")]:
+    for task, obs in _views(done, list(recorded)) or [("gear-insert", "lowdim")]:
         row: dict[str, Any] = {
             "finding": study,
             "claim": claim,
@@ -533,7 +534,7 @@ def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "note": "",
             "command": _ablate_cmd(study, task, obs=obs),
             "reproduces": "not run",
-            "recorded": None,
+            "recorded": _recorded_cell(recorded.get(task) if obs == "lowdim" else None, "+"),
         }
         mine = [r for r in done if (r.task, r.obs) == (task, obs)]
         for run in reversed(mine):  # the latest that reads
