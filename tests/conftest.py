@@ -37,3 +37,14 @@ def analysis_script(monkeypatch, capsys):
         return capsys.readouterr().out.splitlines()
 
     return run
+
+
+@pytest.fixture(scope="session")
+def gl():
+    """An offscreen GL context (MUJOCO_GL=egl or osmesa); skips, saying so, where there is none."""
+    from crdagger.sim.camera import get_renderer
+
+    try:
+        get_renderer()
+    except RuntimeError as e:
+        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")

@@ -16,7 +16,7 @@ import pytest
 from rollouts import digests
 
 from crdagger.runtime.episode import RuntimeConfig, run_episode
-from crdagger.sim.camera import WristCamera, get_renderer
+from crdagger.sim.camera import WristCamera
 from crdagger.sim.tasks import get_task
 from crdagger.sim.tasks.book_flip import (
     COVERS,
@@ -31,14 +31,6 @@ from crdagger.sim.tasks.book_flip import (
 @pytest.fixture(scope="module")
 def book():
     return get_task("book-flip")
-
-
-@pytest.fixture(scope="module")
-def gl():
-    try:
-        get_renderer()
-    except RuntimeError as e:
-        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")
 
 
 def _physics(task, case):

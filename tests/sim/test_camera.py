@@ -13,17 +13,9 @@ import numpy as np
 import pytest
 
 from crdagger.runtime.episode import RuntimeConfig, run_episode
-from crdagger.sim.camera import WristCamera, WristCameraConfig, draw_camera_noise, get_renderer
+from crdagger.sim.camera import WristCamera, WristCameraConfig, draw_camera_noise
 from crdagger.sim.tasks import get_task
 from crdagger.sim.tasks.base import TaskConfig
-
-
-@pytest.fixture(scope="module")
-def gl():
-    try:
-        get_renderer()
-    except RuntimeError as e:
-        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")
 
 
 @pytest.fixture(scope="module")

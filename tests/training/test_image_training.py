@@ -154,7 +154,7 @@ def test_cli_trains_an_image_base_and_refuses_a_lowdim_store(home, make_store):
     r = CliRunner().invoke(app, ["train", "--method", "residual", "--obs", "image", *FAST])
     assert r.exit_code == 2 and "--obs image builds a new base network" in plain(r.output)
     r = CliRunner().invoke(app, ["train", "--method", "base", "--obs", "rgb", *FAST])
-    assert r.exit_code == 2 and "--obs must be lowdim or image" in plain(r.output)
+    assert r.exit_code == 2 and "--obs must be one of lowdim, image" in plain(r.output)
 
 
 def _digest(path: Path) -> str:
@@ -200,16 +200,6 @@ def test_the_residual_embeds_through_the_frozen_image_encoder(home):
     after = BasePolicy.load(base_dir).model.state_dict()
     assert all(torch.equal(state[k], after[k]) for k in state)
     assert any(k.startswith("image_encoder.") for k in state)
-
-
-@pytest.fixture(scope="module")
-def gl():
-    from crdagger.sim.camera import get_renderer
-
-    try:
-        get_renderer()
-    except RuntimeError as e:
-        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")
 
 
 def test_two_rendered_gear_demos_train_an_image_base(gl, tmp_path, monkeypatch):
