@@ -167,15 +167,19 @@ class Finding:
 _S3 = "docs/training.md, session 3 (deployment-case corrections), not regenerated"
 _S3_TRAIN = "docs/training.md, session 3 (training-case corrections), not regenerated"
 _S2 = "docs/training.md, session 2 (training-case corrections), not regenerated"
+_S6 = "docs/training.md, session 6 (the meshing gear, deployment-case corrections), not regenerated"
+_S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
         "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
         "book-flip": Recorded((55, 60), (41, 60), 3, _S3, 0.23, (0.13, 0.35)),
+        "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
     },
     "2": {
         "gear-insert-nomesh": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
         "book-flip": Recorded((55, 60), (56, 60), 3, _S3, -0.02, (-0.10, 0.05)),
+        "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
     },
     "3": {
         "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
@@ -188,10 +192,12 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     "5": {
         "gear-insert-nomesh": Recorded((9, 60), (11, 60), 3, _S3, -0.03, (-0.13, 0.07)),
         "book-flip": Recorded((27, 60), (41, 60), 3, _S3, -0.23, (-0.35, -0.13)),
+        "gear-insert": Recorded((8, 60), (11, 60), 3, _S6, -0.05, (-0.15, 0.07)),
     },
     "5-kl": {  # the runs paired each arm with the base only: the rates' difference, no CI
         "gear-insert-nomesh": Recorded((12, 60), (9, 60), 3, _S3),
         "book-flip": Recorded((34, 60), (27, 60), 3, _S3),
+        "gear-insert": Recorded((7, 60), (8, 60), 3, _S6, -0.02, (-0.10, 0.07)),
     },
     "batch-size": {
         "book-flip": Recorded(
@@ -230,6 +236,18 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         ),
     },
     "heads": {"book-flip": Recorded((18, 20), (11, 20), 1, _S3_TRAIN)},
+    "correction-budget": {
+        "gear-insert": Recorded(
+            (20, 60),
+            (11, 60),
+            3,
+            _S6,
+            0.15,
+            (-0.02, 0.32),
+            note="100 episodes vs base; 80% of the largest gain at 50 episodes; 10 and 20 "
+            "episodes fall below the base (20: -15 [-25, -5])",
+        ),
+    },
     "heads-flow": {"book-flip": Recorded((18, 20), (16, 20), 1, _S3_TRAIN)},
 }
 """finding -> task -> the comparison an earlier session measured (the README's numbers)."""
