@@ -247,6 +247,30 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             note="100 episodes vs base; 80% of the largest gain at 50 episodes; 10 and 20 "
             "episodes fall below the base (20: -15 [-25, -5])",
         ),
+        "book-flip": Recorded(
+            (55, 60),
+            (25, 60),
+            3,
+            _S6_BOOK,
+            0.50,
+            (0.37, 0.63),
+            note="100 episodes vs base; 80% of the largest gain already at 20 episodes "
+            "(10: +35 [+23, +47])",
+        ),
+    },
+    "base-quality": {
+        "book-flip": Recorded(
+            (8, 60),
+            (3, 60),
+            3,
+            _S6_BOOK,
+            0.08,
+            (0.0, 0.17),
+            note="the weakest base that could gain (5%) vs its residual; bases of 0% / 5% / 42% "
+            "gain +0 / +8 [+0, +17] / +42 [+30, +53]: helps from 5%, shown from 42%, no level "
+            "between",
+            reproduces="tie within CI",
+        ),
     },
     "heads-flow": {"book-flip": Recorded((18, 20), (16, 20), 1, _S3_TRAIN)},
 }
