@@ -210,7 +210,9 @@ def test_correction_budget_row_reads_the_paired_curve(tmp_path):
         },
         levels={1: "1-episodes", 2: "2-episodes"},
     )
-    (row,) = _rows(findings_report([run]), "correction-budget")
+    rows = _rows(findings_report([run]), "correction-budget")
+    (row,) = [r for r in rows if r["task"] == run.task]  # the others: recorded numbers only
+    assert all(r["recorded"] and r["reproduces"] == "not run" for r in rows if r is not row)
     assert (row["arm"], row["reference"]) == ("2-episodes", "base")  # the largest budget
     assert row["difference"] == pytest.approx(0.8)
     assert [p["gain"] for p in row["curve"]] == pytest.approx([0.6, 0.8])
@@ -233,7 +235,7 @@ def test_base_quality_row_tests_the_10_to_20_percent_rule(tmp_path):
         levels={1: "demos-1", 2: "demos-2"},
         matched={"demos-1": "base-demos-1", "demos-2": "base-demos-2"},
     )
-    (row,) = _rows(findings_report([run]), "base-quality")
+    (row,) = [r for r in _rows(findings_report([run]), "base-quality") if r["task"] == run.task]
     assert (row["arm"], row["reference"]) == ("demos-1", "base-demos-1")  # the weakest base
     assert row["level_findings"]["shown_to_help_from_base_success"] == pytest.approx(0.1)
     assert row["reproduces"] == "yes"
