@@ -70,3 +70,42 @@ def tiny_stack(base, residual, base_seed: int, residual_seed: int, seed: int):
     if residual is not None:
         runner = ResidualRunner(residual, ResidualTiming(lookahead_s=0.028), seed=residual_seed)
     return PolicyStack(BasePolicy(base, seed=base_seed), runner, seed=seed)
+
+
+def tiny_base(demos: int, batch_size: int, obs: str = "lowdim"):
+    """In the workspace of ``CRDAGGER_HOME``: ``demos`` expert demos of gear-insert (with the
+    wrist camera for ``obs="image"``) and a base trained on them for two steps, on one torch
+    thread. Returns (task, base checkpoint dir)."""
+    import torch
+
+    from crdagger import workspace
+    from crdagger.runtime.collect import CollectConfig, collect_to_store
+    from crdagger.runtime.episode import RuntimeConfig
+    from crdagger.sim.tasks import get_task
+    from crdagger.training.fit import FitConfig
+    from crdagger.training.methods import TrainRequest, train
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        task = get_task("gear-insert")
+        store = workspace.new_store_path(task.name, "demos")
+        runtime = RuntimeConfig(obs=obs)
+        collect_to_store(task, CollectConfig(mode="expert", episodes=demos, runtime=runtime), store)
+        base = workspace.new_model_dir(task.name, "base")
+        model = {"down_dims": (16, 32), "encoder_hidden": (32,), "embed_dim": 16}
+        if obs == "image":
+            model["image_shape"] = (96, 96, 3)
+        train(
+            TrainRequest(
+                method="base",
+                task=task.name,
+                data=(store,),
+                out_dir=base,
+                model=model,
+                fit=FitConfig(epochs=1, max_steps=2, batch_size=batch_size, warmup_steps=1),
+            )
+        )
+    finally:
+        torch.set_num_threads(threads)
+    return task, base

@@ -15,32 +15,17 @@ def tiny_home(tmp_path_factory) -> Path:
     from crdagger import workspace
     from crdagger.runtime.collect import CollectConfig, collect_to_store
     from crdagger.runtime.episode import RuntimeConfig
-    from crdagger.sim.tasks import get_task
-    from crdagger.training.fit import FitConfig
-    from crdagger.training.methods import TrainRequest, train
 
     home = tmp_path_factory.mktemp("ablate-home")
     mp = pytest.MonkeyPatch()
     mp.setenv("CRDAGGER_HOME", str(home))
     mp.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        task = get_task("gear-insert")
-        demos = workspace.new_store_path(task.name, "demos")
-        collect_to_store(task, CollectConfig(mode="expert", episodes=3), demos)
-        base = workspace.new_model_dir(task.name, "base")
-        tiny = {"down_dims": (16, 32), "encoder_hidden": (32,), "embed_dim": 16}
-        train(
-            TrainRequest(
-                method="base",
-                task=task.name,
-                data=(demos,),
-                out_dir=base,
-                model=tiny,
-                fit=FitConfig(epochs=1, max_steps=2, batch_size=32, warmup_steps=1),
-            )
-        )
+        from rollouts import tiny_base
+
+        task, base = tiny_base(demos=3, batch_size=32)
+        torch.set_num_threads(1)
         corr = workspace.new_store_path(task.name, "corrections")
         collect_to_store(
             task,

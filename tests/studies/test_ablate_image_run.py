@@ -20,47 +20,12 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture
-def image_home(tmp_path, monkeypatch):
-    import torch
+def image_home(tmp_path, monkeypatch, gl):
+    from rollouts import tiny_base
 
-    from crdagger import workspace
-    from crdagger.runtime.collect import CollectConfig, collect_to_store
-    from crdagger.runtime.episode import RuntimeConfig
-    from crdagger.sim.camera import get_renderer
-    from crdagger.sim.tasks import get_task
-    from crdagger.training.fit import FitConfig
-    from crdagger.training.methods import TrainRequest, train
-
-    try:
-        get_renderer()
-    except RuntimeError as e:
-        pytest.skip(f"no offscreen GL context on this machine (MUJOCO_GL): {e}")
     monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))
     monkeypatch.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        task = get_task("gear-insert")
-        demos = workspace.new_store_path(task.name, "demos")
-        collect_to_store(
-            task,
-            CollectConfig(mode="expert", episodes=2, runtime=RuntimeConfig(obs="image")),
-            demos,
-        )
-        base = workspace.new_model_dir(task.name, "base")
-        tiny = {"down_dims": (16, 32), "encoder_hidden": (32,), "embed_dim": 16}
-        train(
-            TrainRequest(
-                method="base",
-                task=task.name,
-                data=(demos,),
-                out_dir=base,
-                model={**tiny, "image_shape": (96, 96, 3)},
-                fit=FitConfig(epochs=1, max_steps=2, batch_size=8, warmup_steps=1),
-            )
-        )
-    finally:
-        torch.set_num_threads(threads)
+    tiny_base(demos=2, batch_size=8, obs="image")
     return tmp_path
 
 
