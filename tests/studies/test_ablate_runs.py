@@ -203,6 +203,7 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
         "finetune",
         "finetune-kl",
         "residual-no-base-action",
+        "force-base",
     ]
     per = res.per_seed
     assert (per.groupby("arm")["n"].first() == 1).all()
@@ -217,6 +218,14 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     walls = json.loads((res.directory / "state.json").read_text())["outputs"]
     assert cost["total"] == pytest.approx(sum(o["wall_s"] for o in walls.values()))
     assert json.loads((res.report_dir / "ablation.json").read_text())["cost"][-1]["part"] == "total"
+
+    # the base with force input: a base (no residual) whose frames carry the wrench window
+    from crdagger.policies.checkpoint import read_checkpoint
+    from crdagger.policies.diffusion import FORCE_OBS
+
+    force_base = read_checkpoint(walls["force-base-s0"]["model"])
+    assert force_base.method == "base"
+    assert force_base.model_config["force_window"] == FORCE_OBS["force_window"]
 
     # the post-hoc analyses of docs/training.md read this study's stores and models
     lines = analysis_script("residual_on_axis.py", res.directory)

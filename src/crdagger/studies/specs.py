@@ -79,6 +79,11 @@ UPDATE_METHODS = ("compliant-residual", "residual", "retrain", "finetune", "fine
 UPDATE_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "residual-no-base-action": ("residual", {"base_action": False}),
 }
+FORCE_BASE = "force-base"
+"""The update-method arm of the paper's extra belt baseline (issue 13): a new base of the study
+base's architecture with the contact-wrench window in its observation (``crdagger train
+--method base --obs-force``), trained on the base's demos alone (no corrections). Named so that
+it does not start with ``base``: that prefix marks the arms every variant is paired against."""
 TRACKING_VARIANTS = {
     "eq1": ("eq1", 0.0),
     "eq1-lookahead": ("eq1", "auto"),
@@ -112,7 +117,7 @@ def study_variants(
     return {
         "sampling": tuple(SAMPLER_KINDS),
         "decomposition": ("zero-label", "whole-episode"),
-        "update-method": (*UPDATE_METHODS, *UPDATE_VARIANTS),
+        "update-method": (*UPDATE_METHODS, *UPDATE_VARIANTS, FORCE_BASE),
         "policy-head": tuple(HEADS),
         "correction-method": CORRECTION_METHODS,
         "batch-size": ("one-batch", "small-batches", "small-batches-newest"),

@@ -19,6 +19,7 @@ from typing import Any
 
 from crdagger import workspace
 from crdagger.studies.specs import (
+    FORCE_BASE,
     CORRECTION_METHODS,
     TRACKING_VARIANTS,
     UPDATE_METHODS,
@@ -332,10 +333,28 @@ def plan_update_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int])
     lab = f"labels-{st}"
 
     def arm(v: str, s: int) -> Job:
+        if v == FORCE_BASE:
+            return _base_force_arm(s, ctx)
         method, varied = UPDATE_VARIANTS.get(v, (v, {}))
         return _train_arm(v, s, method, lab, ctx, {**residual_options(st, lab), **varied})
 
     return _shared_store_plan(cfg, ctx, seeds, [st], arm)
+
+
+def _base_force_arm(seed: int, ctx: StudyContext) -> Job:
+    """The base with force input: the study base's network plus the wrench window, from
+    scratch on the base's demos (no corrections, so it depends on no collection)."""
+    from crdagger.policies.diffusion import FORCE_OBS
+
+    params = {
+        "arm": FORCE_BASE,
+        "matched": "base",
+        "method": "base",
+        "law": None,
+        "data": [ctx.demos],
+        "model": {**ctx.base_model, **FORCE_OBS},
+    }
+    return Job(f"{FORCE_BASE}-s{seed}", "train-eval", FORCE_BASE, seed, params)
 
 
 def plan_policy_head(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
@@ -658,7 +677,7 @@ def _needs(cfg: AblationConfig) -> tuple[bool, bool]:
     """(needs demos, needs a shared corrections store from the workspace)."""
     selected = _selected(cfg)
     demos = cfg.study in ("update-method", "main-comparison") and any(
-        v.endswith("retrain") for v in selected
+        v.endswith("retrain") or v == FORCE_BASE for v in selected
     )
     collect = cfg.corrections == "collect" or (cfg.corrections is None and cfg.episodes is not None)
     if cfg.study == "base-quality":  # the spec's demos, else collected (enough for every level)
