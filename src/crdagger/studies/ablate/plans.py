@@ -19,8 +19,8 @@ from typing import Any
 
 from crdagger import workspace
 from crdagger.studies.specs import (
-    FORCE_BASE,
     CORRECTION_METHODS,
+    FORCE_BASE,
     TRACKING_VARIANTS,
     UPDATE_METHODS,
     UPDATE_VARIANTS,
