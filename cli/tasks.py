@@ -62,6 +62,7 @@ def list_cmd(
                 "obs_dim": t.obs_dim,
                 "episode_timeout_s": t.config.duration_s,
                 "why_position_only_fails": cls.why_position_only_fails,
+                "measured_speed": cls.measured_speed,
             }
         )
     if json:
@@ -101,6 +102,10 @@ def show_cmd(
     except RuntimeError as e:
         fail(str(e))
     console.print(f"wrote {out}  ({task}, case {case}: {c.family})")
+    if t.measured_speed:
+        console.print(
+            f"speed, measured: {t.measured_speed} (`crdagger tasks speed {task}` times it here)"
+        )
 
 
 @app.command("speed")

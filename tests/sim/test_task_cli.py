@@ -18,6 +18,9 @@ def test_tasks_list_json():
     assert rows["book-flip"]["stages"] == ["inserted_under", "rotated_up", "standing"]
     assert rows["gear-insert"]["test_cases"] == 20
     assert rows["belt-assembly"]["test_cases"] == 32 and len(rows["belt-assembly"]["stages"]) == 4
+    # every task states how fast it simulated (issue 13 item 5, issue 14): steps/s and wall
+    for name, row in rows.items():
+        assert "physics steps/s" in row["measured_speed"] and " wall " in row["measured_speed"], name
 
 
 @pytest.mark.parametrize(
@@ -105,6 +108,7 @@ def test_show_renders_a_belt_case(tmp_path):
         pytest.skip("no offscreen GL here")
     assert r.exit_code == 0, r.output
     assert png.stat().st_size > 1000
+    assert "physics steps/s" in plain(r.output)
 
 
 def test_tasks_speed_times_the_expert(tmp_path):

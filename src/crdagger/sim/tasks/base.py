@@ -237,6 +237,10 @@ class Task(ABC):
     """Free-camera settings for renders (see :class:`crdagger.sim.render.CameraSpec`)."""
     training: ClassVar[TrainingDefaults] = TrainingDefaults()
     """The task's measured training sizes (:class:`TrainingDefaults`)."""
+    measured_speed: ClassVar[str] = ""
+    """How fast the task simulated on the reference machine (physics steps/s, wall time per
+    episode; the module docstring has the conditions), shown by ``crdagger tasks show``;
+    ``crdagger tasks speed`` measures it on any machine."""
 
     def __init__(self, config: TaskConfig | None = None):
         self.config = config or self.default_config()

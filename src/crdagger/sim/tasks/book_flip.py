@@ -291,6 +291,9 @@ class BookFlipTask(Task):
         "fork under one or two books, rotate them up, push them against the wall to stand (thin unseen books at test)"
     )
     stages: ClassVar[tuple[str, ...]] = ("inserted_under", "rotated_up", "standing")
+    measured_speed: ClassVar[str] = (
+        "privileged expert: 4.7-5.7 k physics steps/s in the 500 Hz loop, 1.05-1.14 s wall per 9.8-12.5 s episode (test cases 0-2, load ~2.5, session 7)"
+    )
     why_position_only_fails: ClassVar[str] = (
         "Two failure modes (paper §5.2). Missed insertion: the fork height comes from a book-edge estimate "
         "biased by ~6 mm (σ); above ~4 mm too high the tip misses the 2 mm bevel and hits the book's side. The hit is a "

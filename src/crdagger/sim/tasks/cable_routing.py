@@ -356,6 +356,9 @@ class CableRoutingTask(Task):
         "route a USB cable (one end fixed, sliding through a finger groove) through three side clips"
     )
     stages: ClassVar[tuple[str, ...]] = ("clip1_routed", "clip2_routed", "clip3_routed")
+    measured_speed: ClassVar[str] = (
+        "privileged expert: 1.6-2.0 k physics steps/s in the 500 Hz loop, 4.8-5.3 s wall per 8.7-9.5 s episode at load ~2 (6.5-7.3 s at load 5-7)"
+    )
     why_position_only_fails: ClassVar[str] = (
         "The paper's two failure modes, from the clip geometry and the cable's stiffness. The height "
         "a cable reaches a clip at depends on how much its span sags and bends, which scales with "

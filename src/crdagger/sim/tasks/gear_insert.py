@@ -132,6 +132,9 @@ class GearInsertTask(Task):
         "insert a held gear onto a round axis (0.3 mm clearance, 0.5 mm chamfer), no meshing; board raised 3 cm at test"
     )
     stages: ClassVar[tuple[str, ...]] = ("aligned_over_axis", "started_on_axis", "fully_seated")
+    measured_speed: ClassVar[str] = (
+        "privileged expert: ~4.1 k physics steps/s in the 500 Hz loop, ~0.46 s wall per ~3.95 s episode (median of 6)"
+    )
     why_position_only_fails: ClassVar[str] = (
         "The capture radius is clearance + chamfer = 0.8 mm, while the camera's axis estimate is off by "
         "~1 mm per axis for a whole episode. A position-only policy lands the bore on the axis rim and "

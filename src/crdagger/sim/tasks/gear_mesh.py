@@ -212,6 +212,9 @@ class GearMeshTask(GearInsertTask):
         "meshed",
         "fully_seated",
     )
+    measured_speed: ClassVar[str] = (
+        "privileged expert: ~3.2 k physics steps/s in the 500 Hz loop, ~0.7 s wall per ~4.25 s episode (median of 6)"
+    )
     why_position_only_fails: ClassVar[str] = (
         GearInsertTask.why_position_only_fails
         + " Once on the axis, the teeth meet the neighbour's: the tooth phase is not observed and "
