@@ -31,7 +31,9 @@ The studies (variants; what is shared; what differs):
     whole-episode episodes (a collected batch gets 30%, the paper's 15 of 50).
 ``update-method``  compliant-residual, residual, retrain (demos + corrections, from scratch, the
     base's architecture), finetune, finetune-kl, residual-no-base-action (the residual without
-    force and without the base command in its pose input) — one store.
+    force and without the base command in its pose input), force-base (the base with force
+    input: the base's network plus the wrench window, from scratch on the demos alone) — one
+    store.
 ``policy-head``  mlp / gaussian / flow heads of the compliant residual — one store.
 ``correction-method``  delta / takeover / offline (observe-then-collect) — each arm collects its
     own batch from the same base, then trains the compliant residual. Offline demos are fresh
