@@ -237,6 +237,13 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
         "residual-no-base-action",
         "residual",
     ]
+    lines = analysis_script("residual_points_human_way.py", res.directory)
+    parts = ("held out, onset", "held out, all", "fitted, onset", "fitted, all")
+    assert [(ln.split()[0], ln[29:45].strip()) for ln in lines] == [
+        (f"{arm}-s0", part)
+        for arm in ("compliant-residual", "residual", "residual-no-base-action")
+        for part in parts
+    ]
     lines = analysis_script("force_sensitivity.py", res.directory)
     assert lines and all(line.startswith("compliant-residual-s0") for line in lines)
     assert all("moved by zeroing the force" in line for line in lines)
