@@ -129,6 +129,10 @@ def eval_command(
             ],
         )
     console.print(table)
+    for a in arms:
+        if a["failure_modes"]:
+            mix = ", ".join(f"{mode} {k}" for mode, k in a["failure_modes"].items())
+            console.print(f"{a['label']} failed by: {mix}")
     console.print(f"rollouts → {out}")
 
 
@@ -191,6 +195,7 @@ def run_eval(
             "success_rate": r.success_rate(),
             "wall_s": r.wall_s,
             "stages": tab.to_dict("records"),
+            "failure_modes": r.failure_mix(),
         }
         for spec, r, tab in zip(specs, results, tables, strict=True)
     ]

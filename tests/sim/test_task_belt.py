@@ -179,6 +179,7 @@ def test_expert_assembles_the_belt_with_sane_physics(task):
     rec = run_episode(task, case, task.expert(case, np.random.default_rng(9)), seed=9)
     m = rec.meta
     assert m["success"], m["stage_results"]
+    assert "failure_mode" not in m  # only a failed episode names how it failed
     assert m["fault"] is None
     assert m["health"]["finite"] and m["health"]["warnings"] == {}
     # Contact penetration stays within the belt's radius (2 mm): nothing passed through.
@@ -240,6 +241,8 @@ def test_a_belt_state_gone_non_finite_ends_the_episode_flagged_and_keeps_earlier
     cfg = RuntimeConfig(duration_s=0.6)
     clean = run_episode(task, case, task.expert(case, np.random.default_rng(0)), 0, config=cfg)
     assert clean.meta["fault"] is None
+    # cut at 0.6 s the pull along the board has not wrapped the small pulley yet
+    assert clean.meta["failure_mode"] == "not on the small pulley"
     bad = run_episode(
         task,
         case,
@@ -254,4 +257,5 @@ def test_a_belt_state_gone_non_finite_ends_the_episode_flagged_and_keeps_earlier
         w.append(bad.to_episode())
     store = EpisodeStore.open(tmp_path / "s.zarr")
     assert len(store) == 2 and store.meta(0).fault is None
+    assert store.meta(0).extra["failure_mode"] == "not on the small pulley"
     assert "non-finite" in store.meta(1).fault

@@ -20,7 +20,9 @@ def test_tasks_list_json():
     assert rows["belt-assembly"]["test_cases"] == 32 and len(rows["belt-assembly"]["stages"]) == 4
     # every task states how fast it simulated (issue 13 item 5, issue 14): steps/s and wall
     for name, row in rows.items():
-        assert "physics steps/s" in row["measured_speed"] and " wall " in row["measured_speed"], name
+        assert "physics steps/s" in row["measured_speed"] and " wall " in row["measured_speed"], (
+            name
+        )
 
 
 @pytest.mark.parametrize(

@@ -12,6 +12,7 @@ come back to the caller in case order, so the store written from them is determi
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -65,6 +66,13 @@ class EvalResult:
     policy_s: float = 0.0
     """Time spent asking the policies, summed over the episodes: with one worker the part of
     ``wall_s`` that is not simulation or stores; with several, summed over their processes."""
+    failures: list[str | None] = field(default_factory=list)
+    """Per episode, how it failed where the task names its failure modes
+    (:meth:`~crdagger.sim.tasks.base.Task.failure_mode`; None: succeeded, or not named)."""
+
+    def failure_mix(self) -> dict[str, int]:
+        """``{failure mode: episodes}`` over the named failures, most frequent first."""
+        return dict(Counter(f for f in self.failures if f is not None).most_common())
 
     def table(self) -> pd.DataFrame:
         return stagewise_table(self.results, self.stages, self.label)
@@ -142,6 +150,7 @@ def evaluate(
     def take(j, rec):
         res.results.append(rec.stage_results)
         res.case_index.append(int(rec.meta["case_index"]))
+        res.failures.append(rec.meta.get("failure_mode"))
         res.policy_s += float(rec.meta.get("policy_s", 0.0))
         if on_episode is not None:
             on_episode(j, rec)

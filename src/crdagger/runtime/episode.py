@@ -178,6 +178,7 @@ class EpisodeRecording:
                 "inject_faults",
                 "injected_faults",
                 "camera",
+                "failure_mode",
             )
             if k in m
         }
@@ -478,6 +479,9 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
         "whole_episode_correction": bool(human is not None and human.mode == "whole-episode"),
         "corrections": list(human.corrections) if human is not None else [],
     }
+    failure = None if ok else task.failure_mode(physics, history)
+    if failure is not None:  # only tasks that name their failure modes (the belt)
+        meta["failure_mode"] = failure
     if camera is not None:
         meta["camera"] = {**camera.config.to_json(), "noise": camera.noise.to_json()}
     if cfg.faults is not None:

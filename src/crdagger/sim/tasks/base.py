@@ -357,6 +357,13 @@ class Task(ABC):
     def success(self, results: dict[str, bool]) -> bool:
         return bool(results[self.stages[-1]])
 
+    def failure_mode(self, physics: TaskPhysics, history: StageHistory) -> str | None:
+        """How a failed episode failed, for a task that names its failure modes (the belt's,
+        from the paper's §5.2), judged once at the end; None: the task names none. The runtime
+        stores it in a failed episode's metadata (``failure_mode``) and ``crdagger eval``
+        counts them per arm."""
+        return None
+
     @staticmethod
     def _ordered(stages: tuple[str, ...], raw: dict[str, bool]) -> dict[str, bool]:
         out, ok = {}, True

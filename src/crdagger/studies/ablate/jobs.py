@@ -194,6 +194,7 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
         "n": len(res.results),
         "eval_s": res.wall_s,
         "eval_policy_s": res.policy_s,
+        "failure_modes": res.failure_mix(),
     }
 
 
