@@ -6,25 +6,25 @@ The question behind the wrist camera: a low-dim residual sees a pose estimate wh
 constant over an episode, so until the tool touches something nothing it observes says which
 way the person will push; one that sees the scene at close range could. For every residual
 model of the study (``compliant-residual-s*``, ``residual-s*``, ``residual-no-base-action-s*``),
-on the study's labelled store: the samples where the person's correction moves the tool
-sideways (the label's lateral translation, averaged over the horizon, over ``MIN_LATERAL_M``)
-while nothing touches the tool (the newest wrench sample under ``CONTACT_N``), and of those the
-share where the residual's own lateral output points the same way (positive dot product; 50%
-is chance), with the mean cosine.
+on the study's labelled store, nothing touching the tool (the newest wrench sample under
+``CONTACT_N``): the share of samples where the residual's lateral output (its first two
+translation components, averaged over the horizon) points the person's way (positive dot
+product; 50% is chance), and the mean cosine. Two sets of samples:
 
-Two sets of such samples. ``onset``: the first pushed sample of each correction (the previous
-query, 20 ms earlier, was not pushed): its label already holds the push (it spans the next
-100 ms) but its inputs do not yet, so only what the residual sees of the scene can tell it the
-direction — the deployment question. ``all``: every pushed sample; once the push moves the
-tool, the inputs carry the push itself (under admittance the measured pose lags the base's
-command by the person's force over the stiffness, and the tool's own motion shows it), so a
-residual that reads its pose input points the person's way there whatever it sees (measured:
-~99% on the low-dim gear), which says nothing about deployment, where no one pushes.
+- ``before``: the residual's queries in the ``BEFORE_S`` before each correction's first touch
+  (``meta.extra["corrections"]``' ``start_s``, where the person's force begins), against the
+  direction of the person's correction ``AHEAD_S`` into it (the label of the query there). Its
+  inputs are built from rows before the push, so only what the residual sees of the scene can
+  tell it the direction — the deployment question, where no one pushes.
+- ``during``: every query whose label moves the tool sideways by over ``MIN_LATERAL_M``, against
+  its own label. Once the push moves the tool the inputs carry the push itself (under admittance
+  the measured pose lags the base's command by the person's force over the stiffness, and the
+  tool's own motion shows it), so a residual that reads its pose input points the person's way
+  there whatever it sees; it says what the residual fits, not what it foresees.
 
-Reported separately for the episodes the model was
-validated on (held out from its fit: the split :func:`crdagger.training.residual.train_residual`
-made, reproduced from the model's seed; the best checkpoint was chosen on them, so they are
-not wholly unseen) and those it was fitted on.
+Each is split into the episodes the model was validated on (held out from its fit: the split
+:func:`crdagger.training.residual.train_residual` made, reproduced from the model's seed; the
+best checkpoint was chosen on them, so they are not wholly unseen) and those it was fitted on.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ from crdagger.training.residual_data import ResidualDataConfig, build_residual_d
 
 CONTACT_N = 1.0
 MIN_LATERAL_M = 0.001
+BEFORE_S = 0.06
+AHEAD_S = 0.1
 ARMS = ("compliant-residual", "residual", "residual-no-base-action")
 
 
@@ -51,9 +53,28 @@ def _lateral(actions: torch.Tensor) -> torch.Tensor:
     return actions[..., :2].mean(dim=1)
 
 
+def before_pairs(
+    store: EpisodeStore, episode: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(query, target)`` sample indices: each query in the ``BEFORE_S`` before a correction
+    starts, and the sample ``AHEAD_S`` after that start in the same episode."""
+    queries, targets = [], []
+    for g in np.unique(episode):
+        rows = np.flatnonzero(episode == g)
+        rows = rows[np.argsort(t[rows])]
+        meta = store.meta(int(g % 1_000_000))  # global id: store index * 1e6 + episode
+        for c in meta.extra.get("corrections", []):
+            s = float(c["start_s"])
+            pre = rows[(t[rows] > s - BEFORE_S) & (t[rows] <= s)]
+            k = rows[np.argmin(np.abs(t[rows] - (s + AHEAD_S)))]
+            queries += pre.tolist()
+            targets += [k] * len(pre)
+    return np.asarray(queries, dtype=int), np.asarray(targets, dtype=int)
+
+
 def agreement(model_dir: Path, store: EpisodeStore) -> dict[str, tuple[int, float, float]]:
-    """``{"<held out | fitted>, <onset | all>": (n samples, share pointing the person's way,
-    mean cosine)}``."""
+    """``{"<held out | fitted>, <before | during>": (samples, share pointing the person's
+    way, mean cosine)}``."""
     info = read_checkpoint(model_dir)
     cfg = info.model_config
     base = BasePolicy.load(info.raw["base_checkpoint"], expect_task=store.task)
@@ -67,35 +88,26 @@ def agreement(model_dir: Path, store: EpisodeStore) -> dict[str, tuple[int, floa
     with torch.no_grad():
         y = model.predict(data.embedding, data.poses, data.wrench if cfg["use_force"] else None)
     human, own = _lateral(data.actions), _lateral(y)
-    free = data.wrench[:, -1, :3].norm(dim=-1) < CONTACT_N
-    pushed = human.norm(dim=-1) > MIN_LATERAL_M
-    cos = torch.nn.functional.cosine_similarity(own, human, dim=-1)
+    free = (data.wrench[:, -1, :3].norm(dim=-1) < CONTACT_N).numpy()
     episodes = sorted(set(data.episode.tolist()))
     _, val_eps = split_episodes(episodes, info.raw["fit"]["val_fraction"], info.raw["fit"]["seed"])
-    held = torch.as_tensor(np.isin(data.episode, val_eps))
-    onset = pushed & ~_previous(pushed, data.episode, data.times_s)
+    held = np.isin(data.episode, val_eps)
+    q, k = before_pairs(store, data.episode, data.times_s)
+    during = np.flatnonzero((human.norm(dim=-1) > MIN_LATERAL_M).numpy())
+    sets = {"before": (q, k), "during": (during, during)}
     out = {}
     for name, part in (("held out", held), ("fitted", ~held)):
-        for which, sel in (("onset", onset), ("all", pushed)):
-            m = free & sel & part
-            n = int(m.sum())
+        for which, (qi, ti) in sets.items():
+            keep = free[qi] & part[qi] & (human[ti].norm(dim=-1) > 0).numpy()
+            qi, ti = qi[keep], ti[keep]
+            cos = torch.nn.functional.cosine_similarity(own[qi], human[ti], dim=-1)
+            n = len(qi)
             out[f"{name}, {which}"] = (
                 n,
-                float((cos[m] > 0).float().mean()) if n else float("nan"),
-                float(cos[m].mean()) if n else float("nan"),
+                float((cos > 0).float().mean()) if n else float("nan"),
+                float(cos.mean()) if n else float("nan"),
             )
     return out
-
-
-def _previous(flag: torch.Tensor, episode: np.ndarray, t: np.ndarray) -> torch.Tensor:
-    """Per sample: ``flag`` of the sample one query earlier in the same episode (False for an
-    episode's first sample)."""
-    prev = torch.zeros_like(flag)
-    order = np.lexsort((t, episode))
-    same = torch.as_tensor(episode[order][1:] == episode[order][:-1])
-    idx = torch.as_tensor(order)
-    prev[idx[1:]] = flag[idx[:-1]] & same
-    return prev
 
 
 def main(study_dir: str) -> None:
@@ -111,7 +123,7 @@ def main(study_dir: str) -> None:
             if model_dir.name.removeprefix(f"{arm}-s").isdigit():
                 for part, (n, share, cos) in agreement(model_dir, store).items():
                     print(
-                        f"{model_dir.name:28s} {part:16s} n={n:5d} pre-contact pushed | "
+                        f"{model_dir.name:28s} {part:16s} n={n:5d} before contact | "
                         f"pointing the person's way {share:6.1%} | mean cosine {cos:+.2f}"
                     )
 

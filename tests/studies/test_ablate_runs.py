@@ -238,7 +238,7 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
         "residual",
     ]
     lines = analysis_script("residual_points_human_way.py", res.directory)
-    parts = ("held out, onset", "held out, all", "fitted, onset", "fitted, all")
+    parts = ("held out, before", "held out, during", "fitted, before", "fitted, during")
     assert [(ln.split()[0], ln[29:45].strip()) for ln in lines] == [
         (f"{arm}-s0", part)
         for arm in ("compliant-residual", "residual", "residual-no-base-action")
