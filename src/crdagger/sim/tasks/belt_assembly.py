@@ -345,11 +345,12 @@ class BeltAssemblyTask(Task):
     )
     case_type: ClassVar[type[Case]] = BeltCase
     training: ClassVar[TrainingDefaults] = TrainingDefaults(
-        demos=150, base_epochs=100, base_lr=1e-3, corrections=50, residual_epochs=60
+        demos=405, base_epochs=18, base_lr=1e-3, corrections=50, residual_epochs=40
     )
-    """NOT MEASURED on the belt yet: the generic defaults of :class:`TrainingDefaults`, written
-    out so that a measurement replaces them here (the paper's base used 405 demos; issue 13
-    item 5)."""
+    """The paper's 405 demos (session 7: collected in 1,892 s, 4.7 s wall an episode beside
+    another job; the expert seated 400 of them) and the gear's measured ~4.4 k base fit steps:
+    18 epochs of 245 steps = 4,410 (4,400 ran, 4.5 steps/s on one thread, 16 min); the
+    residual's 40 epochs as on the gear and book."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.06, 0.0, 0.03),
         "distance": 0.35,
