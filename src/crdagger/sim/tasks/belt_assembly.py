@@ -164,8 +164,23 @@ groove before the correction began). So the cue's height correction is not what 
 person does for a belt whose leading part is over the flange; at the task's 2.5 mm bias it
 corrects nothing (cases 0, 5, 6, 10).
 
-Not yet (issue 13): a height-critical slot (the measured window is ±6 mm of estimate, above, and the plan change it
-needs is open); a cue for a belt whose leading part lies on the flange; items 3-5.
+The learned base (session 7; physics and plan unchanged since session 5, so nothing here was
+chosen with a learned policy's result in view): 405 expert demos (``crdagger collect --mode
+expert --task belt-assembly --episodes 405``: 1,892 s, the expert seated 400), the diffusion
+base at the gear's ~4.4 k fit steps (``crdagger train --method base --task belt-assembly --lr
+1e-3 --epochs 18``: 16 min on one thread). On the 32 test cases (``crdagger eval --task
+belt-assembly``, seed 0): on the small pulley 20/32, slotted 10/32, tightened 3/32, **seated
+2/32 = 6% [2%, 20%]** (the paper's base: 15.6%). Its failures (``failure_mode``): not on the
+small pulley 12, **missed slotting 10, slippage 7**, not seated 1 — the paper's two failure
+modes are 17 of its 30 failures. They come from imitation error (the base's own heights and
+pulls), not from the perception bias alone, which the stand-in (31/32, same estimates) shows
+to be tolerated. The privileged expert and the stand-in on the same 32 cases: 31/32 each, the
+one failure of each ``not seated``.
+
+Not yet (issue 13): a height-critical slot for a position-only *scripted* policy (the measured
+window is ±6 mm of estimate, above, and the plan change it needs is open); a cue for a belt whose
+leading part lies on the flange, and for a belt never threaded over the small pulley (the
+learned base's most frequent failure; the cue corrects heights at the big pulley only).
 """
 
 from __future__ import annotations
