@@ -349,9 +349,10 @@ class BeltAssemblyTask(Task):
         "as 'move along the pulley until the slot is found'. Belt slippage: the small pulley holds the "
         "belt under one 2 mm flange; pulled upward too far (the wrong way) the belt tilts over it and "
         "slips off, which the growing belt tension announces before it happens. "
-        "MEASURED here, neither happens at the 2.5 mm bias: the slot tolerates about ±6 mm of height "
-        "estimate, because the held piece rides on the top flange at any height below it (the "
-        "module docstring says why and what would change it)."
+        "MEASURED here: the scripted position-only stand-in shows neither at the 2.5 mm bias (the slot "
+        "tolerates about ±6 mm of height estimate: the held piece rides on the top flange below "
+        "that), while the learned diffusion base (405 demos, 2/32 seated) ends 10 of its 32 test "
+        "episodes in missed slotting and 7 in slippage (the module docstring has both)."
     )
     obs_fields: ClassVar[tuple[tuple[str, int], ...]] = (
         ("tool_pose9", 9),
