@@ -305,6 +305,14 @@ FINDINGS: tuple[Finding, ...] = (
         ),
     ),
     _f(
+        "force-base",
+        "Force input alone lifts the base (the base with force input vs the base)",
+        "15.6% -> 43.8%, +28 pts (belt)",
+        "+",
+        (Source(_UM, "force-base", "base"),),
+        default_task="belt-assembly",
+    ),
+    _f(
         "3",
         "Finding 3: on-policy delta corrections beat take-over (HG-DAgger)",
         "+45 pts (book)",
