@@ -339,7 +339,7 @@ class BeltAssemblyTask(Task):
         "released_seated",
     )
     measured_speed: ClassVar[str] = (
-        "privileged expert: 2.0-2.5 k physics steps/s in the 500 Hz loop, 3.2-4.1 s of CPU per 7.7-9 s episode (session 5, loaded 2-core machine); 405 demos collected at 5.0 s wall per episode beside one other job (session 7)"
+        "privileged expert: 2.0-2.5 k physics steps/s in the 500 Hz loop, 3.2-4.1 s of CPU per 7.7-9 s episode (session 5, loaded 2-core machine); 405 expert demos collected at 4.7 s wall per episode beside one other job (session 7)"
     )
     why_position_only_fails: ClassVar[str] = (
         "Two failure modes (paper §5.2). Missed slotting: the big pulley's groove height comes from a "
