@@ -169,17 +169,23 @@ _S3_TRAIN = "docs/training.md, session 3 (training-case corrections), not regene
 _S2 = "docs/training.md, session 2 (training-case corrections), not regenerated"
 _S6 = "docs/training.md, session 6 (the meshing gear, deployment-case corrections), not regenerated"
 _S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated"
+_S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
         "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
         "book-flip": Recorded((55, 60), (41, 60), 3, _S3, 0.23, (0.13, 0.35)),
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
+        "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
+    },
+    "force-base": {
+        "belt-assembly": Recorded((20, 96), (5, 96), 3, _S7, 0.16, (0.06, 0.25)),
     },
     "2": {
         "gear-insert-nomesh": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
         "book-flip": Recorded((55, 60), (56, 60), 3, _S3, -0.02, (-0.10, 0.05)),
         "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
+        "belt-assembly": Recorded((0, 96), (0, 96), 3, _S7, 0.0, (0.0, 0.0)),
     },
     "3": {
         "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
