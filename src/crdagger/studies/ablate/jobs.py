@@ -56,6 +56,11 @@ def _runtime(cfg: AblationConfig, law: str | None, obs: str = "lowdim"):
     return replace(rt, admittance=replace(rt.admittance, law=law)) if law else rt
 
 
+FROM_SCRATCH = ("retrain", "base")
+"""Methods whose network trains from scratch (retrain on demos + corrections; force-base's new
+base on the demos): no base under them, the base's learning rate and ``retrain_epochs``."""
+
+
 def _fit(cfg: AblationConfig, method: str, seed: int):
     from crdagger.sim.tasks import training_defaults
     from crdagger.training.fit import FitConfig
@@ -67,10 +72,7 @@ def _fit(cfg: AblationConfig, method: str, seed: int):
         kw["max_steps"] = cfg.max_steps
     if method in RESIDUAL_METHODS:  # the residual's own defaults (ResidualTrainConfig)
         return FitConfig(epochs=cfg.residual_epochs, warmup_steps=50, ema=False, **kw)
-    if method in (
-        "retrain",
-        "base",
-    ):  # from scratch, so at the base's learning rate (docs/training.md)
+    if method in FROM_SCRATCH:  # at the base's learning rate (docs/training.md)
         lr = training_defaults(cfg.task).base_lr
         return FitConfig(epochs=cfg.retrain_epochs, lr=lr, **kw)
     return FitConfig(epochs=cfg.finetune_epochs, **kw)
@@ -227,7 +229,7 @@ def _job_train_eval(job, p, cfg, ctx, run, tracker) -> dict:
         task=ctx.task,
         data=tuple(p["data"]),
         out_dir=out,
-        base=None if method in ("retrain", "base") else Path(base),
+        base=None if method in FROM_SCRATCH else Path(base),
         fit=_fit(cfg, method, job.seed),
         model=p.get("model") or {},
         kl_weight=cfg.kl_weight,

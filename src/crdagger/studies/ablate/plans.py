@@ -334,14 +334,14 @@ def plan_update_method(cfg: AblationConfig, ctx: StudyContext, seeds: list[int])
 
     def arm(v: str, s: int) -> Job:
         if v == FORCE_BASE:
-            return _base_force_arm(s, ctx)
+            return _force_base_arm(s, ctx)
         method, varied = UPDATE_VARIANTS.get(v, (v, {}))
         return _train_arm(v, s, method, lab, ctx, {**residual_options(st, lab), **varied})
 
     return _shared_store_plan(cfg, ctx, seeds, [st], arm)
 
 
-def _base_force_arm(seed: int, ctx: StudyContext) -> Job:
+def _force_base_arm(seed: int, ctx: StudyContext) -> Job:
     """The base with force input: the study base's network plus the wrench window, from
     scratch on the base's demos (no corrections, so it depends on no collection)."""
     from crdagger.policies.diffusion import FORCE_OBS
