@@ -7,12 +7,16 @@ correction-method, multi-batch, tracking and main-comparison.
 from __future__ import annotations
 
 import json
+import runpy
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 from textutil import plain
 
+from crdagger.data.store import EpisodeStore
+from crdagger.policies.base import BasePolicy
 from crdagger.studies.ablate import run_ablation
 from crdagger.studies.specs import AblationConfig
 from crdagger.tracking import get_tracker
@@ -247,6 +251,23 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     lines = analysis_script("force_sensitivity.py", res.directory)
     assert lines and all(line.startswith("compliant-residual-s0") for line in lines)
     assert all("moved by zeroing the force" in line for line in lines)
+
+    # the force-base re-run with its wrench zeroed, paired with its own evaluation and the base
+    lines = analysis_script("force_base_wrench_zeroed.py", res.directory)
+    assert [ln.split()[0] for ln in lines] == ["wrench-zeroed", "base"]
+    assert all(" vs force-base: " in ln and ln.endswith("seeds 0") for ln in lines)
+    zeroed = EpisodeStore.open(res.directory / "analysis" / "force-base-wrench-zeroed-s0.zarr")
+    assert len(zeroed.episode_ids) == len(
+        EpisodeStore.open(res.directory / "evals" / "force-base-s0.zarr").episode_ids
+    )
+    script = Path(__file__).parents[2] / "experiments/analysis/force_base_wrench_zeroed.py"
+    wrench_zeroed = runpy.run_path(str(script))["wrench_zeroed"]
+    base = BasePolicy.load(walls["force-base-s0"]["model"])
+    width = 6 * base.force_window
+    obs, wrench = np.ones(base.obs_dim - width), np.full((base.force_window, 6), 2.0)
+    with wrench_zeroed():
+        assert (base.frame(obs, wrench)[-width:] == 0).all()
+    assert (base.frame(obs, wrench)[-width:] == 2).all()  # restored after
 
 
 def test_batch_size_one_batch_vs_small_batches(home):
