@@ -143,6 +143,8 @@ def _finish(
     for r in rows:
         table.add_row(*r)
     console.print(table)
+    for arm, mix in report.summary.get("failure_modes", {}).items():
+        console.print(f"{arm} failed by: " + ", ".join(f"{m} {k}" for m, k in mix.items()))
     for name, p in written.items():
         console.print(f"{name}: {p}")
     if run_id:

@@ -12,12 +12,16 @@ from crdagger.reports.ablation import ArmEval, paired_comparison
 from crdagger.reports.common import InputError
 
 
-def _store(tmp_path, name, outcomes, seeds=None):
+def _store(tmp_path, name, outcomes, seeds=None, failures=None):
     eps = []
     for case, ok in enumerate(outcomes):
         ep = eval_episode(name, {"aligned": True, "seated": bool(ok)})
+        extra = {"failure_mode": failures[case]} if failures and failures[case] else {}
         ep.meta = dataclasses.replace(
-            ep.meta, case_index=case, seed=(seeds or list(range(100, 200)))[case]
+            ep.meta,
+            case_index=case,
+            seed=(seeds or list(range(100, 200)))[case],
+            extra=ep.meta.extra | extra,
         )
         eps.append(ep)
     return write_store(tmp_path / f"{name}.zarr", eps)
@@ -115,3 +119,62 @@ def test_study_cost_splits_each_job_and_adds_up():
     assert s["unsplit (jobs run before the split was recorded)"] == 3.0
     assert s["total"] == 86.5 and s.drop("total").sum() == pytest.approx(86.5)
     assert cost.loc["total", "share"] == 1.0
+
+
+def test_failure_modes_are_counted_per_arm_over_its_seeds(tmp_path):
+    arms = []
+    for s in (0, 1):
+        d = tmp_path / f"s{s}"
+        d.mkdir()
+        slip, miss = "belt slippage", "missed slotting"
+        arms += [
+            ArmEval("base", s, _store(d, "base", [0, 0, 1], failures=[miss, slip, None])),
+            ArmEval("arm", s, _store(d, "arm", [1, 0, 1], failures=[None, miss, None]), "base"),
+        ]
+    rep = paired_comparison(arms)
+    assert rep.summary["failure_modes"] == {
+        "base": {"belt slippage": 2, "missed slotting": 2},  # a tie: by name
+        "arm": {"missed slotting": 2},
+    }
+    assert rep.tables["failures"]["episodes"].sum() == 6
+    rep.close()
+    # a task that names no failure modes: no table, no key
+    base, arm = _store(tmp_path, "b", [0, 1]), _store(tmp_path, "a", [1, 1])
+    rigid = paired_comparison([ArmEval("base", 0, base), ArmEval("arm", 0, arm, "base")])
+    assert "failures" not in rigid.tables and "failure_modes" not in rigid.summary
+    rigid.close()
+
+
+def test_report_ablation_prints_how_each_arm_failed(tmp_path, monkeypatch):
+    import json
+
+    from textutil import plain
+    from typer.testing import CliRunner
+
+    from crdagger.cli.main import app
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path / "ws"))
+    miss = "missed slotting"
+    base = _store(tmp_path, "base", [0, 0, 1], failures=[miss, miss, None])
+    arm = _store(tmp_path, "force-base", [1, 0, 1], failures=[None, "belt slippage", None])
+    study = tmp_path / "update-method-belt-assembly-x"
+    study.mkdir()
+    outputs = {
+        "base-s0": {"arm": "base", "seed": 0, "eval_store": str(base)},
+        "force-base-s0": {
+            "arm": "force-base",
+            "seed": 0,
+            "eval_store": str(arm),
+            "matched": "base",
+        },
+    }
+    config = {"study": "update-method", "task": "belt-assembly"}
+    (study / "state.json").write_text(json.dumps({"config": config, "outputs": outputs}))
+    args = ["report", "ablation", "update-method", "--study-dir", str(study), "--no-track"]
+    out = CliRunner().invoke(app, args)
+    assert out.exit_code == 0, out.output
+    text = plain(out.output)
+    assert " base failed by: missed slotting 2 " in text
+    assert " force-base failed by: belt slippage 1 " in text
+    js = CliRunner().invoke(app, [*args, "--json"])
+    assert json.loads(js.output)["failure_modes"]["base"] == {miss: 2}

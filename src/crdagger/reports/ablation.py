@@ -39,14 +39,22 @@ class ArmEval:
 
 
 def _read(a: ArmEval) -> tuple[EpisodeStore, pd.DataFrame]:
-    """The arm's store and one row per rollout: ``case``, ``visit``, ``episode_seed``, ``success``."""
+    """The arm's store and one row per rollout: ``case``, ``visit``, ``episode_seed``,
+    ``success``, ``failure_mode`` (how it failed, where the task names it; else None)."""
     s = open_store(a.store)
     rows = []
     for i in s.episode_ids:
         m = s.meta(i)
         if m.case_index is None:
             raise InputError(f"{s.path} episode {i} has no case_index: not an evaluation store")
-        rows.append({"case": int(m.case_index), "episode_seed": m.seed, "success": bool(m.success)})
+        rows.append(
+            {
+                "case": int(m.case_index),
+                "episode_seed": m.seed,
+                "success": bool(m.success),
+                "failure_mode": m.extra.get("failure_mode"),
+            }
+        )
     if not rows:
         raise InputError(f"{s.path} holds no episodes")
     df = pd.DataFrame(rows)
@@ -91,9 +99,10 @@ def paired_comparison(
     """Each arm vs ``against`` (default: its matched base arm), pooled over repeats.
 
     Tables: ``paired`` (one row per arm: pairs, rates, difference, bootstrap CI, wins, losses,
-    McNemar p), ``headline`` (the same, formatted for reading) and ``pairs`` (every episode
-    pair). Figure ``paired``: the differences with their
-    intervals. Summary: the ``paired`` table's rows keyed by arm.
+    McNemar p), ``headline`` (the same, formatted for reading), ``pairs`` (every episode
+    pair) and, for a task that names its failure modes, ``failures`` (per arm, how its failed
+    rollouts failed; also ``summary["failure_modes"]``). Figure ``paired``: the differences
+    with their intervals. Summary: the ``paired`` table's rows keyed by arm.
     """
     arms = list(arms)
     if not arms:
@@ -163,6 +172,12 @@ def paired_comparison(
         "against": against,
         "arms": {r["arm"]: {k: v for k, v in r.items() if k != "arm"} for r in rows},
     }
+    failures = _failures(names, read)
+    if not failures.empty:
+        summary["failure_modes"] = {
+            arm: dict(zip(g["failure_mode"], g["episodes"].astype(int), strict=True))
+            for arm, g in failures.groupby("arm", sort=False)
+        }
     pct = lambda x: f"{100 * x:.0f}%"  # noqa: E731
     headline = pd.DataFrame(
         {
@@ -192,10 +207,24 @@ def paired_comparison(
             "paired": table,
             "headline": headline,
             "pairs": pd.concat(pair_tables, ignore_index=True),
+            **({"failures": failures} if not failures.empty else {}),
         },
         figures={"paired": fig},
         inputs=inputs,
     )
+
+
+def _failures(names: list[str], read: dict) -> pd.DataFrame:
+    """Per arm (every arm, base arms too), pooled over its seeds: how its failed rollouts
+    failed, for a task that names its failure modes (``arm``, ``failure_mode``, ``episodes``,
+    most frequent first); empty when no rollout names one."""
+    rows = []
+    for name in names:
+        modes = pd.concat([df["failure_mode"] for (a, _), (_, df) in read.items() if a == name])
+        counts = modes.dropna().value_counts()
+        for mode in sorted(counts.index, key=lambda m: (-counts[m], m)):  # ties by name
+            rows.append({"arm": name, "failure_mode": mode, "episodes": int(counts[mode])})
+    return pd.DataFrame(rows, columns=["arm", "failure_mode", "episodes"])
 
 
 def _plot(table: pd.DataFrame, title: str):
