@@ -65,7 +65,7 @@ def ablate(
         bool,
         typer.Option(
             "--resume",
-            help="Continue the latest run of this ablation: finished children are not rerun.",
+            help="Continue the latest run of this ablation on the inputs it started from: finished children are not rerun.",
         ),
     ] = False,
     spec: Annotated[

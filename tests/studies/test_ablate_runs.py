@@ -126,14 +126,17 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     assert experiments == {"gear-insert"}  # the parent's and every child's
     assert labels_in == {"labels-zero-label": "output", "post-onset-s0": "training"}
     assert list(res.summary["arm"]) == ["base", "uniform", "around-onset", "post-onset"]
+    # the inputs it started from are recorded, for a resume to read the same ones
+    from crdagger import workspace
+
+    inputs = json.loads((res.directory / "state.json").read_text())["inputs"]
+    assert inputs["corrections"] == str(workspace.latest_store("gear-insert", "corrections"))
     assert (res.summary["n"] == 1).all() and set(res.summary["matched_base"].dropna()) == {"base"}
     for f in ("stagewise.png", "summary.csv", "per-seed.csv", "stagewise.csv"):
         assert (res.report_dir / f).stat().st_size > 0
     assert res.report_dir == home / "reports" / "ablate-sampling" / "gear-insert"
 
     # the paired report reads the finished study's evaluation stores
-    import json
-
     from typer.testing import CliRunner
 
     from crdagger.cli.main import app
@@ -171,6 +174,33 @@ def test_sampling_two_workers_loses_nothing_then_resume_reruns_nothing(home):
     assert again.ran == [] and set(again.reused) == expected
     assert again.parent_run_id == res.parent_run_id and again.directory == res.directory
     assert children(home / "data" / "mlflow.db", res.parent_run_id)[1] == len(expected)
+
+
+def test_a_resumed_study_reads_the_inputs_it_started_from(home, tmp_path, monkeypatch):
+    """Not the workspace's latest: a collection after the start must not change what the
+    study's remaining jobs read."""
+    import shutil
+
+    from crdagger import workspace
+    from crdagger.studies.ablate import AblationState, resolve_context
+    from crdagger.studies.ablate.driver import INPUTS, resume_context
+
+    ws = tmp_path / "ws"
+    shutil.copytree(home, ws)  # the module's workspace must not gain a store
+    monkeypatch.setenv("CRDAGGER_HOME", str(ws))
+    cfg = tiny("update-method")  # reads the base, the demos and the corrections
+    started = resolve_context(cfg, ws / "study")
+    state = AblationState(ws / "study", {}, inputs={k: getattr(started, k) for k in INPUTS})
+    newer = workspace.new_store_path("gear-insert", "corrections")
+    shutil.copytree(started.corrections, newer)
+    assert workspace.latest_store("gear-insert", "corrections").resolve() == newer.resolve()
+
+    assert resume_context(cfg, state) == started
+    # a state written before inputs were recorded resolves the latest, as it did
+    assert resume_context(cfg, AblationState(ws / "study", {})).corrections == str(newer.resolve())
+    shutil.rmtree(started.corrections)
+    with pytest.raises(workspace.MissingStepError, match="no longer exists"):
+        resume_context(cfg, state)
 
 
 def test_policy_head_resume_reruns_only_the_failed_child(home, monkeypatch):

@@ -18,6 +18,9 @@ class StudyState:
     outputs: dict[str, dict] = field(default_factory=dict)
     """step or job -> {"path": ..., "run_id": ..., "summary": {...}, ...}"""
     failed: dict[str, str] = field(default_factory=dict)
+    inputs: dict[str, str | None] = field(default_factory=dict)
+    """The stores and checkpoints the study started from (an ablation's base, demos and
+    corrections), so a resume reads the same ones even after newer ones appear."""
 
     @property
     def file(self) -> Path:
@@ -29,6 +32,7 @@ class StudyState:
             "parent_run_id": self.parent_run_id,
             "outputs": self.outputs,
             "failed": self.failed,
+            "inputs": self.inputs,
         }
         tmp = self.file.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc, indent=2, default=str))
@@ -43,4 +47,5 @@ class StudyState:
             parent_run_id=d.get("parent_run_id"),
             outputs=d.get("outputs", {}),
             failed=d.get("failed", {}),
+            inputs=d.get("inputs", {}),
         )

@@ -19,7 +19,7 @@ from typing import Any
 
 from crdagger import workspace
 from crdagger.studies.ablate.jobs import run_job
-from crdagger.studies.ablate.plans import Job, plan_jobs, resolve_context
+from crdagger.studies.ablate.plans import Job, StudyContext, plan_jobs, resolve_context
 from crdagger.studies.specs import AblationConfig, SpecError, study_variants
 from crdagger.studies.state import StudyState
 
@@ -76,6 +76,27 @@ def arm_evals(state: AblationState) -> list:
             a.seed,
         ),
     )
+
+
+INPUTS = ("base", "demos", "corrections")
+"""What a study reads from the workspace (the latest unless a spec or an option names it)."""
+
+
+def resume_context(cfg: AblationConfig, state: AblationState) -> StudyContext:
+    """The inputs of a resumed study: the ones it started from (its ``state.inputs``), not the
+    workspace's latest, which a later collection or training may have replaced. A recorded
+    input that is gone is a :class:`~crdagger.workspace.MissingStepError` naming it. A study
+    written before inputs were recorded resolves the latest, as it did."""
+    started = {
+        k: v for k, v in state.inputs.items() if k in INPUTS and v and getattr(cfg, k) is None
+    }
+    gone = [f"{k} {v}" for k, v in started.items() if not Path(v).exists()]
+    if gone:
+        raise workspace.MissingStepError(
+            f"cannot resume {state.directory}: it started from {', '.join(gone)}, which no "
+            "longer exists; rerun without --resume to start a new study on the latest inputs"
+        )
+    return resolve_context(replace(cfg, **started), state.directory)
 
 
 def _config(config: dict) -> AblationConfig:
@@ -221,10 +242,11 @@ def _run(cfg, tracker, executor, resume, note, t0) -> AblationResult:
         # the inputs are checked before the directory is made: a refused study leaves none
         ctx = resolve_context(cfg, d)
         d.mkdir(parents=True)
-        state = AblationState(directory=d, config=cfg.identity())
+        inputs = {k: getattr(ctx, k) for k in INPUTS}
+        state = AblationState(directory=d, config=cfg.identity(), inputs=inputs)
         state.save()
     else:
-        ctx = resolve_context(cfg, state.directory)
+        ctx = resume_context(cfg, state)
     jobs = plan_jobs(cfg, ctx)
     note(
         "plan",
