@@ -151,7 +151,9 @@ def test_multi_batch_compares_the_most_batches_with_one_fewer(tmp_path):
             "3-batches": [[1, 1, 0, 0]],
         },
     )
-    (row,) = _rows(findings_report([run]), "multi-batch")
+    (row,) = [
+        r for r in _rows(findings_report([run]), "multi-batch") if r["task"] == "gear-insert-nomesh"
+    ]
     assert (row["arm"], row["reference"]) == ("3-batches", "2-batches")
     assert row["difference"] == pytest.approx(-0.25)
     assert row["reproduces"] == "tie within CI"

@@ -170,6 +170,7 @@ _S2 = "docs/training.md, session 2 (training-case corrections), not regenerated"
 _S6 = "docs/training.md, session 6 (the meshing gear, deployment-case corrections), not regenerated"
 _S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated"
 _S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case corrections), not regenerated"
+_S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -190,6 +191,16 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     "3": {
         "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
         "book-flip": Recorded((38, 40), (33, 40), 2, _S3, 0.12, (-0.02, 0.28)),
+        "belt-assembly": Recorded(
+            (1, 64),
+            (0, 64),
+            2,
+            _S8,
+            0.02,
+            (0.0, 0.05),
+            note="both below the base (6%): the simulated person rescued 1 of 50 episodes "
+            "in either mode",
+        ),
     },
     "4": {
         "gear-insert-nomesh": Recorded((2, 20), (3, 20), 1, _S2),
@@ -216,6 +227,15 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     },
     "multi-batch": {
         "gear-insert-nomesh": Recorded((26, 60), (28, 60), 3, _S3, -0.03, (-0.18, 0.13)),
+        "belt-assembly": Recorded(
+            (0, 32),
+            (0, 32),
+            1,
+            _S8,
+            0.0,
+            (0.0, 0.0),
+            note="1 / 2 / 3 batches 3% / 0% / 0% against the base's 6%",
+        ),
     },
     "sampling": {
         "gear-insert-nomesh": Recorded((23, 60), (24, 60), 3, _S2, -0.02, (-0.15, 0.13)),
