@@ -17,8 +17,8 @@ starts as soon as its inputs exist; finished jobs are recorded in
 ``data/ablations/<study>-<task>-<stamp>/state.json`` (outputs: stores, checkpoints, results) and
 ``--resume`` reruns only the jobs that did not finish (FINISHED child run *and* recorded
 outputs), on the base, demos and corrections the study started from (``state.json``'s
-``inputs``), not on newer ones collected since. At the end a summary table, the per-seed table and a stage-wise success plot with
-Wilson intervals go to ``reports/ablate-<study>/<task>/`` and into the parent run's artifacts;
+``inputs``), not on newer ones collected since. At the end a summary table, the per-seed
+table and a stage-wise success plot with Wilson intervals go to ``reports/ablate-<study>/<task>/`` and into the parent run's artifacts;
 ``crdagger report ablation <study>`` adds the paired comparison (each arm vs its matched base on
 the same rollouts, :mod:`crdagger.reports.ablation`). An image study (``--obs image``: the wrist
 camera, over an image base) is kept apart: ``<study>-<task>-image-<stamp>``, its own resume and
