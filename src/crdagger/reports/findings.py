@@ -205,16 +205,19 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     "4": {
         "gear-insert-nomesh": Recorded((2, 20), (3, 20), 1, _S2),
         "book-flip": Recorded((13, 20), (13, 20), 1, _S3),
+        "belt-assembly": Recorded((4, 96), (5, 96), 3, _S8, -0.01, (-0.05, 0.03)),
     },
     "5": {
         "gear-insert-nomesh": Recorded((9, 60), (11, 60), 3, _S3, -0.03, (-0.13, 0.07)),
         "book-flip": Recorded((27, 60), (41, 60), 3, _S3, -0.23, (-0.35, -0.13)),
         "gear-insert": Recorded((8, 60), (11, 60), 3, _S6, -0.05, (-0.15, 0.07)),
+        "belt-assembly": Recorded((0, 96), (5, 96), 3, _S8, -0.05, (-0.10, -0.01)),
     },
     "5-kl": {  # the runs paired each arm with the base only: the rates' difference, no CI
         "gear-insert-nomesh": Recorded((12, 60), (9, 60), 3, _S3),
         "book-flip": Recorded((34, 60), (27, 60), 3, _S3),
         "gear-insert": Recorded((7, 60), (8, 60), 3, _S6, -0.02, (-0.10, 0.07)),
+        "belt-assembly": Recorded((1, 96), (0, 96), 3, _S8, 0.01, (0.0, 0.03)),
     },
     "batch-size": {
         "book-flip": Recorded(
