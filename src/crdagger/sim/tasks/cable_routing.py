@@ -381,11 +381,11 @@ class CableRoutingTask(Task):
     training: ClassVar[TrainingDefaults] = TrainingDefaults(
         demos=200, base_epochs=55, base_lr=1e-3, corrections=50, residual_epochs=40
     )
-    """NOT MEASURED on this task: the paper's 200 demos, and the gear's measured ~4k base fit
-    steps (90 epochs on 150 gear demos of ~7 s) scaled to 200 demos of ~9 s (55 epochs); the
-    gear's residual epochs. 200 demos fit: ~9 s simulated each, 5-7 s wall per episode on a
-    quiet machine (module docstring, "Speed"): ~10 min on 2 workers, 30-60 min when the
-    machine is loaded."""
+    """The paper's 200 demos and the gear's residual epochs. Measured in session 8: the 200
+    demos took 2,107 s on a machine loaded ~4 (the expert routed all three clips in 200/200);
+    55 epochs are 7,095 fit steps (129 an epoch; the ~4k of the gear's base was the aim when
+    55 was chosen) at 2.3 steps/s loaded, best validation loss 0.0067 at the end; that base
+    routes 2/20 test cases (10% [3, 30]; clip 1 5/20, clip 2 4/20)."""
     camera: ClassVar[dict[str, Any]] = {
         "lookat": (0.15, 0.0, 0.41),
         "distance": 0.5,
