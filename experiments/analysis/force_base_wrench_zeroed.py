@@ -92,6 +92,7 @@ def main(study_dir: str) -> None:
             f"({r['wins']} won, {r['losses']} lost), seeds {', '.join(map(str, seeds))}"
         )
 
+
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit(__doc__)
