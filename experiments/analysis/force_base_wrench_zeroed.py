@@ -16,7 +16,6 @@ and reused on a second run.
 
 from __future__ import annotations
 
-import json
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,6 +28,7 @@ from crdagger.policies.base import BasePolicy
 from crdagger.reports.ablation import ArmEval, paired_comparison
 from crdagger.runtime.policies import PolicySpec
 from crdagger.sim.tasks import get_task
+from crdagger.studies.ablate import AblationState, arm_evals
 
 ARM = "force-base"
 ZEROED = "wrench-zeroed"
@@ -49,18 +49,19 @@ def wrench_zeroed():
         BasePolicy.frame = frame
 
 
-def zeroed_eval(study: Path, seed: int) -> Path:
-    """The seed's force-base re-run with its wrench zeroed (stored once, then reused)."""
-    out = study / "analysis" / f"{ARM}-{ZEROED}-s{seed}.zarr"
+def zeroed_eval(study: Path, arm: ArmEval, model: str) -> Path:
+    """The force base ``model`` re-run on ``arm``'s episodes with its wrench zeroed (stored
+    once, then reused)."""
+    out = study / "analysis" / f"{ARM}-{ZEROED}-s{arm.seed}.zarr"
     if out.exists():
         return out
-    arm_store = EpisodeStore.open(study / "evals" / f"{ARM}-s{seed}.zarr")
+    arm_store = EpisodeStore.open(arm.store)
     out.parent.mkdir(exist_ok=True)
     with wrench_zeroed():
         evaluate_arms(
             get_task(arm_store.task),
-            [PolicySpec(str(study / "models" / f"{ARM}-s{seed}"))],
-            EvalConfig(episodes=len(arm_store.episode_ids), seed=seed, workers=1),
+            [PolicySpec(model)],
+            EvalConfig(episodes=len(arm_store.episode_ids), seed=arm.seed, workers=1),
             out,
         )
     return out
@@ -68,28 +69,24 @@ def zeroed_eval(study: Path, seed: int) -> Path:
 
 def main(study_dir: str) -> None:
     study = Path(study_dir)
-    state = json.loads((study / "state.json").read_text())
-    seeds = sorted(
-        int(d.name.removeprefix(f"{ARM}-s"))
-        for d in (study / "models").glob(f"{ARM}-s*")
-        if d.name.removeprefix(f"{ARM}-s").isdigit()
-    )
-    if not seeds:
-        sys.exit(f"{study} has no {ARM}-s* models: run the update-method study with its {ARM} arm")
-    if any(state["outputs"].get(f"{ARM}-s{s}", {}).get("arm") != ARM for s in seeds):
-        sys.exit(f"{study}: a {ARM} model has no finished evaluation; `--resume` the study first")
+    state = AblationState.load(study)
+    evals = arm_evals(state)
+    force = [a for a in evals if a.arm == ARM]
+    if not force:
+        sys.exit(f"{study} has no evaluated {ARM} arm: run (or `--resume`) the update-method study")
+    base = {a.seed: a for a in evals if a.arm == "base"}
     arms = []
-    for s in seeds:
-        arms.append(ArmEval(ARM, s, study / "evals" / f"{ARM}-s{s}.zarr"))
-        arms.append(ArmEval(ZEROED, s, zeroed_eval(study, s)))
-        arms.append(ArmEval("base", s, study / "evals" / f"base-s{s}.zarr"))
+    for a in force:
+        model = state.outputs[f"{ARM}-s{a.seed}"]["model"]
+        arms += [a, ArmEval(ZEROED, a.seed, zeroed_eval(study, a, model)), base[a.seed]]
     rep = paired_comparison(arms, against=ARM)
+    seeds = ", ".join(str(a.seed) for a in force)
     for _, r in rep.tables["paired"].iterrows():
         n = int(r["pairs"])
         print(
             f"{r['arm']:14s} vs {ARM}: {r['rate'] * n:.0f}/{n} vs {r['reference_rate'] * n:.0f}/{n}, "
             f"difference {r['difference']:+.1%} [{r['ci_low']:+.1%}, {r['ci_high']:+.1%}] "
-            f"({r['wins']} won, {r['losses']} lost), seeds {', '.join(map(str, seeds))}"
+            f"({r['wins']} won, {r['losses']} lost), seeds {seeds}"
         )
 
 
