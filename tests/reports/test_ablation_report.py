@@ -8,11 +8,12 @@ import pytest
 from _report_data import eval_episode, write_store
 from scipy.stats import binomtest
 
+from crdagger.data.faults import HELD, fault_reason
 from crdagger.reports.ablation import ArmEval, paired_comparison
 from crdagger.reports.common import InputError
 
 
-def _store(tmp_path, name, outcomes, seeds=None, failures=None):
+def _store(tmp_path, name, outcomes, seeds=None, failures=None, faults=None):
     eps = []
     for case, ok in enumerate(outcomes):
         ep = eval_episode(name, {"aligned": True, "seated": bool(ok)})
@@ -22,6 +23,7 @@ def _store(tmp_path, name, outcomes, seeds=None, failures=None):
             case_index=case,
             seed=(seeds or list(range(100, 200)))[case],
             extra=ep.meta.extra | extra,
+            fault=(faults or {}).get(case),
         )
         eps.append(ep)
     return write_store(tmp_path / f"{name}.zarr", eps)
@@ -143,6 +145,22 @@ def test_failure_modes_are_counted_per_arm_over_its_seeds(tmp_path):
     rigid = paired_comparison([ArmEval("base", 0, base), ArmEval("arm", 0, arm, "base")])
     assert "failures" not in rigid.tables and "failure_modes" not in rigid.summary
     rigid.close()
+
+
+def test_rollouts_the_controller_held_fail_by_the_fault_in_stores_of_any_age(tmp_path):
+    """Stores written before held rollouts were named carry only the episode's fault line: the
+    report names the failure from it, for a rigid task too; a sensor fault alone, or a
+    success with a fault, names nothing."""
+    held = fault_reason({}, "reference jumped 24.6 mm / 0.7 deg in one step")
+    spikes = fault_reason({"spikes": {"wrench_wrist": 1}})
+    arm = _store(tmp_path, "arm", [0, 0, 1, 0], faults={0: held, 1: spikes, 2: held})
+    base = _store(tmp_path, "base", [0, 1, 1, 0])
+    rep = paired_comparison([ArmEval("base", 0, base), ArmEval("arm", 0, arm, "base")])
+    assert rep.summary["failure_modes"] == {"arm": {HELD: 1}}
+    assert rep.tables["failures"].to_dict("records") == [
+        {"arm": "arm", "failure_mode": HELD, "episodes": 1}
+    ]
+    rep.close()
 
 
 def test_report_ablation_prints_how_each_arm_failed(tmp_path, monkeypatch):

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -122,3 +124,37 @@ def test_the_controller_runs_with_the_tasks_own_gains(monkeypatch):
     soft = lambda c: dataclasses.replace(c, stiffness=np.asarray(c.stiffness) * 0.25)  # noqa: E731
     monkeypatch.setattr(type(gear), "admittance", lambda self, c: soft(c))
     assert np.abs(poses() - default).max() > 1e-4
+
+
+class _LeapingExpert:
+    """The gear's expert, except that its reference leaps 3 cm up for one tick at 0.5 s: more
+    than the controller accepts in one step (``max_reference_jump_m``), so it holds the robot."""
+
+    def __init__(self, expert):
+        self.expert, self.done = expert, False
+
+    def __getattr__(self, name):  # the optional hooks of the wrapped expert
+        return getattr(self.expert, name)
+
+    def act(self, t_s, physics, obs):
+        T, w = self.expert.act(t_s, physics, obs)
+        self.done = self.expert.done
+        if abs(t_s - 0.5) < 1e-9:
+            T = T.copy()
+            T[2, 3] += 0.03
+        return T, w
+
+
+def test_a_rollout_the_controller_held_fails_by_the_fault_whatever_the_task_names():
+    from crdagger.data.faults import HELD
+
+    task = get_task("gear-insert")
+    case = task.test_case(1)
+    expert = _LeapingExpert(task.expert(case, np.random.default_rng(3)))
+    rec = run_episode(task, case, expert, seed=3, config=RuntimeConfig(duration_s=2.0))
+    jump = re.fullmatch(r"reference jumped ([\d.]+) mm / [\d.]+ deg in one step", rec.meta["fault"])
+    assert jump and abs(float(jump[1]) - 30.0) < 1.0  # the leap, plus the expert's own step
+    assert rec.meta["success"] is False and rec.meta["failure_mode"] == HELD
+    # the robot stayed where the fault found it: the stored episode says why it is faulted
+    ep = rec.to_episode()
+    assert ep.meta.fault.startswith("controller fault: reference jumped")

@@ -22,7 +22,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SpikeConfig", "clean_streams", "fault_reason", "find_spikes"]
+__all__ = ["HELD", "SpikeConfig", "clean_streams", "failure_mode", "fault_reason", "find_spikes"]
+
+CONTROLLER_FAULT = "controller fault: "
+HELD = "held by a controller fault"
+"""The failure mode of a rollout the controller held (a refused reference froze the robot for
+the rest of the episode, whatever the task would have called the failure)."""
 
 
 @dataclass(frozen=True)
@@ -114,5 +119,17 @@ def fault_reason(found: Mapping[str, Any], controller_fault: str | None = None) 
         what = ", ".join(f"{k} {v}" for k, v in sorted(found["spikes"].items()))
         parts.append(f"F/T spikes ({what})")
     if controller_fault:
-        parts.append(f"controller fault: {controller_fault}")
+        parts.append(CONTROLLER_FAULT + controller_fault)
     return "; ".join(parts) or None
+
+
+def failure_mode(success: bool, fault: str | None, named: str | None) -> str | None:
+    """How a rollout failed: :data:`HELD` when a controller fault held it (``fault`` as stored,
+    :func:`fault_reason`'s line), else the task's own name for the failure (``named``, None
+    where the task names none); None for a success. A sensor fault alone names nothing: the
+    robot kept moving, so the task's reading stands."""
+    if success:
+        return None
+    if fault is not None and CONTROLLER_FAULT in fault:
+        return HELD
+    return named

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import binomtest
 
+from crdagger.data.faults import failure_mode
 from crdagger.data.store import EpisodeStore
 from crdagger.reports.common import InputError, Report, StoreLike, input_record, open_store, pyplot
 
@@ -40,7 +41,8 @@ class ArmEval:
 
 def _read(a: ArmEval) -> tuple[EpisodeStore, pd.DataFrame]:
     """The arm's store and one row per rollout: ``case``, ``visit``, ``episode_seed``,
-    ``success``, ``failure_mode`` (how it failed, where the task names it; else None)."""
+    ``success``, ``failure_mode`` (how it failed: held by a controller fault, or the task's
+    name for it where the task names one; else None)."""
     s = open_store(a.store)
     rows = []
     for i in s.episode_ids:
@@ -52,7 +54,10 @@ def _read(a: ArmEval) -> tuple[EpisodeStore, pd.DataFrame]:
                 "case": int(m.case_index),
                 "episode_seed": m.seed,
                 "success": bool(m.success),
-                "failure_mode": m.extra.get("failure_mode"),
+                # Derived again for stores written before held rollouts were named.
+                "failure_mode": failure_mode(
+                    bool(m.success), m.fault, m.extra.get("failure_mode")
+                ),
             }
         )
     if not rows:
@@ -100,9 +105,9 @@ def paired_comparison(
 
     Tables: ``paired`` (one row per arm: pairs, rates, difference, bootstrap CI, wins, losses,
     McNemar p), ``headline`` (the same, formatted for reading), ``pairs`` (every episode
-    pair) and, for a task that names its failure modes, ``failures`` (per arm, how its failed
-    rollouts failed; also ``summary["failure_modes"]``). Figure ``paired``: the differences
-    with their intervals. Summary: the ``paired`` table's rows keyed by arm.
+    pair) and, where any rollout was held by a controller fault or failed in a way its task
+    names, ``failures`` (per arm, how its failed rollouts failed; also
+    ``summary["failure_modes"]``). Figure ``paired``: the differences with their intervals. Summary: the ``paired`` table's rows keyed by arm.
     """
     arms = list(arms)
     if not arms:
@@ -216,8 +221,8 @@ def paired_comparison(
 
 def _failures(names: list[str], read: dict) -> pd.DataFrame:
     """Per arm (every arm, base arms too), pooled over its seeds: how its failed rollouts
-    failed, for a task that names its failure modes (``arm``, ``failure_mode``, ``episodes``,
-    most frequent first); empty when no rollout names one."""
+    failed (``arm``, ``failure_mode``, ``episodes``, most frequent first): held by a controller
+    fault, or the task's own name for the failure (the belt's); empty when no rollout has one."""
     rows = []
     for name in names:
         modes = pd.concat([df["failure_mode"] for (a, _), (_, df) in read.items() if a == name])

@@ -36,6 +36,7 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control import AdmittanceConfig, AdmittanceController
+from crdagger.data.faults import failure_mode, fault_reason
 from crdagger.sim.robot import FaultInjection, ServoConfig
 from crdagger.sim.tasks.base import Case, Policy, Task, TaskPhysics
 
@@ -160,7 +161,7 @@ class EpisodeRecording:
         faulty reading is stored as a flagged episode rather than ending the collection
         (:mod:`crdagger.data.faults` says why stored, not dropped)."""
         from crdagger.data.episode import Episode
-        from crdagger.data.faults import clean_streams, fault_reason
+        from crdagger.data.faults import clean_streams
         from crdagger.data.schema import EpisodeMeta
 
         m = self.meta
@@ -479,8 +480,12 @@ def _episode_ticks(task: Task, rollout: Rollout, cfg: RuntimeConfig):
         "whole_episode_correction": bool(human is not None and human.mode == "whole-episode"),
         "corrections": list(human.corrections) if human is not None else [],
     }
-    failure = None if ok else task.failure_mode(physics, history)
-    if failure is not None:  # only tasks that name their failure modes (the belt)
+    failure = failure_mode(
+        ok,
+        None if ctrl.fault is None else fault_reason({}, ctrl.fault),
+        None if ok else task.failure_mode(physics, history),
+    )
+    if failure is not None:  # a held robot, or a task that names its failure modes (the belt)
         meta["failure_mode"] = failure
     if camera is not None:
         meta["camera"] = {**camera.config.to_json(), "noise": camera.noise.to_json()}
