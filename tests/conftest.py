@@ -25,13 +25,13 @@ def _isolated_workspace(tmp_path_factory, monkeypatch):
 
 @pytest.fixture
 def analysis_script(monkeypatch, capsys):
-    """Run ``experiments/analysis/NAME ARG`` as a script; returns its printed lines."""
+    """Run ``experiments/analysis/NAME ARG...`` as a script; returns its printed lines."""
     import runpy
     from pathlib import Path
 
-    def run(name: str, arg) -> list[str]:
+    def run(name: str, *args) -> list[str]:
         path = Path(__file__).parents[1] / "experiments" / "analysis" / name
-        monkeypatch.setattr("sys.argv", [str(path), str(arg)])
+        monkeypatch.setattr("sys.argv", [str(path), *map(str, args)])
         capsys.readouterr()
         runpy.run_path(str(path), run_name="__main__")
         return capsys.readouterr().out.splitlines()

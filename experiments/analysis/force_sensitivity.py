@@ -5,7 +5,12 @@
 For every ``compliant-residual-s*`` model of the study, on up to 4000 of its training samples
 (the study's labelled store, the model's own frozen base): how far its translation output moves
 when the force window is zeroed or shuffled across samples, beside the output and label sizes,
-split by whether the tool touches anything (last wrench sample over 1 N).
+split by whether the tool touches anything (last wrench sample over 1 N). Then its gain: how far
+the translation output moves when a 1 N step is added to each contact-force axis over the
+newest 8 samples of the window (32 ms, as a sudden contact would), beside the spread of the
+contact force it was trained on. A gain of several mm per N on a task whose training forces
+spread ~0.05 N is an extrapolation: the residual's own motion can make a newton (cable
+routing, docs/training.md session 9).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from crdagger.training.residual_data import ResidualDataConfig, build_residual_d
 
 CONTACT_N = 1.0
 TRANSLATION, WRENCH = slice(0, 3), slice(9, 12)
+STEP_SAMPLES = 8
 
 
 def _mm(x: torch.Tensor) -> float:
@@ -72,6 +78,19 @@ def main(study_dir: str) -> None:
                 f"| target wrench {float(y[m][..., WRENCH].norm(dim=-1).mean()):.2f} N (label "
                 f"{float(A[m][..., WRENCH].norm(dim=-1).mean()):.2f})"
             )
+        gains = []
+        for axis in range(3):
+            moved = []
+            for sign in (1.0, -1.0):
+                stepped = W.clone()
+                stepped[:, -STEP_SAMPLES:, axis] += sign
+                moved.append(_mm(_moved(model.predict(E, P, stepped), y)))
+            gains.append(f"{'xyz'[axis]} {max(moved):.1f}")
+        spread = ", ".join(f"{'xyz'[a]} {float(W[..., a].std()):.3f}" for a in range(3))
+        print(
+            f"{model_dir.name:22s} gain to a 1 N step [mm/N]: {', '.join(gains)} | training "
+            f"contact force std [N]: {spread}"
+        )
 
 
 if __name__ == "__main__":

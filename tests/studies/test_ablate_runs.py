@@ -17,6 +17,8 @@ from textutil import plain
 
 from crdagger.data.store import EpisodeStore
 from crdagger.policies.base import BasePolicy
+from crdagger.policies.residual import IDENTITY_POSE9
+from crdagger.policies.residual_runner import ResidualRunner
 from crdagger.studies.ablate import run_ablation
 from crdagger.studies.specs import AblationConfig
 from crdagger.tracking import get_tracker
@@ -280,23 +282,41 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     ]
     lines = analysis_script("force_sensitivity.py", res.directory)
     assert lines and all(line.startswith("compliant-residual-s0") for line in lines)
-    assert all("moved by zeroing the force" in line for line in lines)
+    *contact, gain = lines
+    assert contact and all("moved by zeroing the force" in line for line in contact)
+    assert "gain to a 1 N step [mm/N]: x " in gain and "training contact force std [N]" in gain
 
     # the force-base re-run with its wrench zeroed, paired with its own evaluation and the base
-    lines = analysis_script("force_base_wrench_zeroed.py", res.directory)
-    assert [ln.split()[0] for ln in lines] == ["wrench-zeroed", "base"]
-    assert all(" vs force-base: " in ln and ln.endswith("seeds 0") for ln in lines)
+    lines = analysis_script("wrench_zeroed.py", res.directory)
+    assert [ln.split()[0] for ln in lines if " vs " in ln] == ["wrench-zeroed", "base"]
+    assert all(ln.endswith("seeds 0") for ln in lines if " vs force-base: " in ln)
     zeroed = EpisodeStore.open(res.directory / "analysis" / "force-base-wrench-zeroed-s0.zarr")
     assert len(zeroed.episode_ids) == len(
         EpisodeStore.open(res.directory / "evals" / "force-base-s0.zarr").episode_ids
     )
-    script = Path(__file__).parents[2] / "experiments/analysis/force_base_wrench_zeroed.py"
-    wrench_zeroed = runpy.run_path(str(script))["wrench_zeroed"]
+    # and the compliant residual: the residual over its own base, its wrench zeroed too
+    lines = analysis_script("wrench_zeroed.py", res.directory, "compliant-residual")
+    assert [ln.split()[0] for ln in lines if " vs " in ln] == ["wrench-zeroed", "base"]
+    assert (res.directory / "analysis" / "compliant-residual-wrench-zeroed-s0.zarr").is_dir()
+    script = Path(__file__).parents[2] / "experiments/analysis/wrench_zeroed.py"
+    ns = runpy.run_path(str(script))
     base = BasePolicy.load(walls["force-base-s0"]["model"])
     width = 6 * base.force_window
     obs, wrench = np.ones(base.obs_dim - width), np.full((base.force_window, 6), 2.0)
-    with wrench_zeroed():
+    residual = ResidualRunner.load(walls["compliant-residual-s0"]["model"])
+    g = residual.geometry
+    emb, poses = (
+        np.zeros(residual.model.config.embed_dim),
+        np.tile(IDENTITY_POSE9, (g.pose_history, 1)),
+    )
+    pressed = np.full((g.force_window, 6), 50.0)
+    with ns["wrench_zeroed"]():
         assert (base.frame(obs, wrench)[-width:] == 0).all()
+        zeroed = residual.predict(emb, poses, pressed)
+    free = residual.predict(emb, poses, np.zeros_like(pressed))
+    for a, b in zip(zeroed, free, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(residual.predict(emb, poses, pressed)[0], free[0])  # restored
     assert (base.frame(obs, wrench)[-width:] == 2).all()  # restored after
 
 
