@@ -1,9 +1,10 @@
 """Does an arm with force input use the force, and is the force what makes or breaks it?
 
-    python experiments/analysis/wrench_zeroed.py data/ablations/update-method-<task>-<utc> [ARM]
+    python experiments/analysis/wrench_zeroed.py data/ablations/<study>-<task>-<utc> [ARM]
 
-ARM is ``force-base`` (the default: the base with force input) or ``compliant-residual``.
-For every ``ARM-s*`` model of an update-method study: evaluate it again on its own arm's
+ARM is any trained arm of the study (default ``force-base``, the update-method study's base
+with force input; ``compliant-residual``; a decomposition study's ``zero-label``...). For
+every ``ARM-s*`` model of the study: evaluate it again on its own arm's
 episodes (the study's cases, seed and batch, so every pair meets the same case, noise and
 perception bias) with every wrench window its networks see zeroed, i.e. the window they see
 in free space all the time, and compare, pooled over seeds with the study's paired bootstrap,
@@ -35,7 +36,6 @@ from crdagger.runtime.policies import PolicySpec
 from crdagger.sim.tasks import get_task
 from crdagger.studies.ablate import AblationState, arm_evals
 
-ARMS = ("force-base", "compliant-residual")
 ZEROED = "wrench-zeroed"
 
 
@@ -61,11 +61,12 @@ def wrench_zeroed():
         ResidualRunner.predict_episodes = staticmethod(predict)
 
 
-def policy_of(arm: str, model: str) -> PolicySpec:
-    """The arm's policy: the force base alone, or the residual over the base it was trained on."""
-    if arm == "force-base":
+def policy_of(model: str) -> PolicySpec:
+    """A base checkpoint alone, or a residual over the base it was trained on."""
+    info = read_checkpoint(model)
+    if info.kind != "residual":
         return PolicySpec(model)
-    return PolicySpec(read_checkpoint(model).raw["base_checkpoint"], model)
+    return PolicySpec(info.raw["base_checkpoint"], model)
 
 
 def zeroed_eval(study: Path, arm: ArmEval, model: str) -> Path:
@@ -79,7 +80,7 @@ def zeroed_eval(study: Path, arm: ArmEval, model: str) -> Path:
     with wrench_zeroed():
         evaluate_arms(
             get_task(arm_store.task),
-            [policy_of(arm.arm, model)],
+            [policy_of(model)],
             EvalConfig(episodes=len(arm_store.episode_ids), seed=arm.seed, workers=1),
             out,
         )
@@ -87,15 +88,15 @@ def zeroed_eval(study: Path, arm: ArmEval, model: str) -> Path:
 
 
 def main(study_dir: str, name: str = "force-base") -> None:
-    if name not in ARMS:
-        sys.exit(f"unknown arm {name!r}: choose one of {', '.join(ARMS)}")
     study = Path(study_dir)
     state = AblationState.load(study)
     evals = arm_evals(state)
     chosen = [a for a in evals if a.arm == name]
-    if not chosen:
+    trained = sorted({a.arm for a in evals if "model" in state.outputs[f"{a.arm}-s{a.seed}"]})
+    if not chosen or name not in trained:
         sys.exit(
-            f"{study} has no evaluated {name} arm: run (or `--resume`) the update-method study"
+            f"{study} has no evaluated, trained {name} arm; its trained arms: "
+            f"{', '.join(trained) or 'none'} (or run the study, `--resume` it)"
         )
     base = {a.seed: a for a in evals if a.arm == "base"}
     arms = []

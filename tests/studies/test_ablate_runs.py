@@ -298,6 +298,8 @@ def test_update_method_every_method_end_to_end(home, analysis_script):
     lines = analysis_script("wrench_zeroed.py", res.directory, "compliant-residual")
     assert [ln.split()[0] for ln in lines if " vs " in ln] == ["wrench-zeroed", "base"]
     assert (res.directory / "analysis" / "compliant-residual-wrench-zeroed-s0.zarr").is_dir()
+    with pytest.raises(SystemExit, match="no evaluated, trained base arm; its trained arms: "):
+        analysis_script("wrench_zeroed.py", res.directory, "base")  # the base arm is not trained
     script = Path(__file__).parents[2] / "experiments/analysis/wrench_zeroed.py"
     ns = runpy.run_path(str(script))
     base = BasePolicy.load(walls["force-base-s0"]["model"])
