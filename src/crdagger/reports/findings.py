@@ -171,6 +171,11 @@ _S6 = "docs/training.md, session 6 (the meshing gear, deployment-case correction
 _S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated"
 _S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 _S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case corrections), not regenerated"
+_S9 = "docs/training.md, session 9 (the cable's 200-demo base, deployment-case corrections), not regenerated"
+_CABLE_HELD = (
+    "the controller held 59 of 60 episodes: the residual's force input, 10-20 std beyond its "
+    "training forces, closes an unstable loop with the cable"
+)
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -178,6 +183,9 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "book-flip": Recorded((55, 60), (41, 60), 3, _S3, 0.23, (0.13, 0.35)),
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
+        "cable-routing": Recorded(
+            (0, 60), (6, 60), 3, _S9, -0.10, (-0.18, -0.03), note=_CABLE_HELD
+        ),
     },
     "force-base": {
         "belt-assembly": Recorded((20, 96), (5, 96), 3, _S7, 0.16, (0.06, 0.25)),
@@ -187,6 +195,15 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "book-flip": Recorded((55, 60), (56, 60), 3, _S3, -0.02, (-0.10, 0.05)),
         "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
         "belt-assembly": Recorded((0, 96), (0, 96), 3, _S7, 0.0, (0.0, 0.0)),
+        "cable-routing": Recorded(
+            (0, 60),
+            (0, 60),
+            3,
+            _S9,
+            0.0,
+            (0.0, 0.0),
+            note="the residual without force pushes the cable down all episode and sticks at clip 2",
+        ),
     },
     "3": {
         "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
@@ -212,12 +229,22 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "book-flip": Recorded((27, 60), (41, 60), 3, _S3, -0.23, (-0.35, -0.13)),
         "gear-insert": Recorded((8, 60), (11, 60), 3, _S6, -0.05, (-0.15, 0.07)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S8, -0.05, (-0.10, -0.01)),
+        "cable-routing": Recorded((3, 60), (6, 60), 3, _S9, -0.05, (-0.15, 0.05)),
     },
     "5-kl": {  # the runs paired each arm with the base only: the rates' difference, no CI
         "gear-insert-nomesh": Recorded((12, 60), (9, 60), 3, _S3),
         "book-flip": Recorded((34, 60), (27, 60), 3, _S3),
         "gear-insert": Recorded((7, 60), (8, 60), 3, _S6, -0.02, (-0.10, 0.07)),
         "belt-assembly": Recorded((1, 96), (0, 96), 3, _S8, 0.01, (0.0, 0.03)),
+        "cable-routing": Recorded(
+            (13, 60),
+            (3, 60),
+            3,
+            _S9,
+            0.17,
+            (0.05, 0.28),
+            note="finetune + KL is the only arm above the base (22% vs 10%, +12 [+5, +20])",
+        ),
     },
     "batch-size": {
         "book-flip": Recorded(
