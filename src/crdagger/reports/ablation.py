@@ -55,9 +55,7 @@ def _read(a: ArmEval) -> tuple[EpisodeStore, pd.DataFrame]:
                 "episode_seed": m.seed,
                 "success": bool(m.success),
                 # Derived again for stores written before held rollouts were named.
-                "failure_mode": failure_mode(
-                    bool(m.success), m.fault, m.extra.get("failure_mode")
-                ),
+                "failure_mode": failure_mode(bool(m.success), m.fault, m.extra.get("failure_mode")),
             }
         )
     if not rows:
@@ -107,7 +105,8 @@ def paired_comparison(
     McNemar p), ``headline`` (the same, formatted for reading), ``pairs`` (every episode
     pair) and, where any rollout was held by a controller fault or failed in a way its task
     names, ``failures`` (per arm, how its failed rollouts failed; also
-    ``summary["failure_modes"]``). Figure ``paired``: the differences with their intervals. Summary: the ``paired`` table's rows keyed by arm.
+    ``summary["failure_modes"]``). Figure ``paired``: the differences with their intervals.
+    Summary: the ``paired`` table's rows keyed by arm.
     """
     arms = list(arms)
     if not arms:

@@ -172,10 +172,6 @@ _S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated
 _S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 _S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 _S9 = "docs/training.md, session 9 (the cable's 200-demo base, deployment-case corrections), not regenerated"
-_CABLE_HELD = (
-    "the controller held 59 of 60 episodes: the residual's force input, 10-20 std beyond its "
-    "training forces, closes an unstable loop with the cable"
-)
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -184,7 +180,14 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
         "cable-routing": Recorded(
-            (0, 60), (6, 60), 3, _S9, -0.10, (-0.18, -0.03), note=_CABLE_HELD
+            (0, 60),
+            (6, 60),
+            3,
+            _S9,
+            -0.10,
+            (-0.18, -0.03),
+            note="the controller held 59 of 60 episodes: the residual's force input, 10-20 std "
+            "beyond its training forces, closes an unstable loop with the cable",
         ),
     },
     "force-base": {
