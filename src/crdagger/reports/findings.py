@@ -171,6 +171,7 @@ _S6 = "docs/training.md, session 6 (the meshing gear, deployment-case correction
 _S6_BOOK = "docs/training.md, session 6 (README-size book base), not regenerated"
 _S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 _S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case corrections), not regenerated"
+_S9_BOOK = "docs/training.md, session 9 (README-size book base), not regenerated"
 _S9 = "docs/training.md, session 9 (the cable's 200-demo base, deployment-case corrections), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
@@ -252,10 +253,13 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     "batch-size": {
         "book-flip": Recorded(
             (17, 20),
-            (17, 20),
+            (13, 20),
             1,
-            _S2,
-            note="against the cumulative small-batch arm; the newest-batch-only arm was not run",
+            _S9_BOOK,
+            0.20,
+            (0.05, 0.40),
+            note="one batch 85%, newest-batch-only small batches 65%, cumulative small batches "
+            "90% (vs one batch +5 [+0, +15]); base 30%",
         ),
     },
     "multi-batch": {
