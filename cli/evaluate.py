@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from crdagger.cli.common import console, fail, print_json
+from crdagger.data.faults import failed_by
 
 
 def resolve_residual(task: str, residual: str | None) -> str | None:
@@ -131,8 +132,7 @@ def eval_command(
     console.print(table)
     for a in arms:
         if a["failure_modes"]:
-            mix = ", ".join(f"{mode} {k}" for mode, k in a["failure_modes"].items())
-            console.print(f"{a['label']} failed by: {mix}")
+            console.print(failed_by(a["label"], a["failure_modes"]))
     console.print(f"rollouts → {out}")
 
 

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from crdagger.cli.common import console, fail, print_json, warn
+from crdagger.data.faults import failed_by
 
 if TYPE_CHECKING:
     from crdagger.reports.common import Report
@@ -144,7 +145,7 @@ def _finish(
         table.add_row(*r)
     console.print(table)
     for arm, mix in report.summary.get("failure_modes", {}).items():
-        console.print(f"{arm} failed by: " + ", ".join(f"{m} {k}" for m, k in mix.items()))
+        console.print(failed_by(arm, mix))
     for name, p in written.items():
         console.print(f"{name}: {p}")
     if run_id:

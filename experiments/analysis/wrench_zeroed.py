@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crdagger.data.faults import failed_by
 from crdagger.data.store import EpisodeStore
 from crdagger.evaluation.evaluate import EvalConfig, evaluate_arms
 from crdagger.policies.base import BasePolicy
@@ -113,7 +114,7 @@ def main(study_dir: str, name: str = "force-base") -> None:
             f"({r['wins']} won, {r['losses']} lost), seeds {seeds}"
         )
     for arm, mix in rep.summary.get("failure_modes", {}).items():
-        print(f"{arm} failed by: " + ", ".join(f"{m} {k}" for m, k in mix.items()))
+        print(failed_by(arm, mix))
 
 
 if __name__ == "__main__":

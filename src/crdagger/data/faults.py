@@ -22,7 +22,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["HELD", "SpikeConfig", "clean_streams", "failure_mode", "fault_reason", "find_spikes"]
+__all__ = [
+    "HELD",
+    "SpikeConfig",
+    "clean_streams",
+    "failed_by",
+    "failure_mode",
+    "fault_reason",
+    "find_spikes",
+]
 
 CONTROLLER_FAULT = "controller fault: "
 HELD = "held by a controller fault"
@@ -133,3 +141,9 @@ def failure_mode(success: bool, fault: str | None, named: str | None) -> str | N
     if fault is not None and CONTROLLER_FAULT in fault:
         return HELD
     return named
+
+
+def failed_by(who: str, mix: Mapping[str, int]) -> str:
+    """One line saying how ``who``'s failed rollouts failed (``mix``: failure mode -> episodes,
+    as :func:`failure_mode` names them)."""
+    return f"{who} failed by: " + ", ".join(f"{mode} {n}" for mode, n in mix.items())
