@@ -10,7 +10,11 @@ as a ratio to the 4x goal of issue 18 (at 16 environments). Worker processes mul
 by the cores on top (``crdagger evaluate --workers``). Lockstep batches the networks only:
 each episode's physics and controller still cost what they cost alone, so the speed-up is
 bounded by the share of a rollout that is inference, which a task with many contacts (the
-meshing gear's teeth) makes smaller.
+meshing gear's teeth) makes smaller. Hence the split it also prints, per episode tick: the
+episode's own loop (physics, servo, sensors, controller, recording: ``sim``) and the policy
+stack (networks and the stack's per-episode interpolation: ``policy``, from each recording's
+``policy_s``), and the bound on the speed-up that follows from it: even with batched policy
+calls that cost nothing, lockstep gives at most (single sim + single policy) / batched sim.
 """
 
 from __future__ import annotations
@@ -53,7 +57,9 @@ def models(task):
     return base.eval(), res.eval()
 
 
-def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> float:
+def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> dict:
+    """Rollouts/s of ``envs`` rollouts run ``batch`` at a time, and the per-tick split of their
+    time: ``sim_us`` (the episodes' own loops) and ``policy_us`` (the policy stacks)."""
     cases = task.test_cases()
     ro = []
     for j in range(envs):
@@ -61,10 +67,18 @@ def rollouts_per_s(task, base, res, envs: int, batch: int, seconds: float) -> fl
         stack = PolicyStack(BasePolicy(base, seed=j), r, seed=j)
         ro.append(Rollout(cases[j % len(cases)], stack, seed=j, mode="none"))
     cfg = RuntimeConfig(duration_s=seconds)
+    recs = []
     t0 = time.perf_counter()
     for b in range(0, envs, batch):
-        run_lockstep(task, ro[b : b + batch], cfg)
-    return envs / (time.perf_counter() - t0)
+        recs += run_lockstep(task, ro[b : b + batch], cfg)
+    wall = time.perf_counter() - t0
+    ticks = sum(len(r.streams["robot"]["t"]) for r in recs)
+    policy = sum(r.meta["policy_s"] for r in recs)
+    return {
+        "per_s": envs / wall,
+        "sim_us": 1e6 * (wall - policy) / ticks,
+        "policy_us": 1e6 * policy / ticks,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -78,13 +92,27 @@ def main(argv: list[str] | None = None) -> dict:
     base, res = models(task)
     out = {}
     for label, r in (("base", None), ("base+residual", res)):
-        single = rollouts_per_s(task, base, r, args.envs, 1, args.seconds)
-        batched = rollouts_per_s(task, base, r, args.envs, args.envs, args.seconds)
-        out[label] = {"single_per_s": single, "batched_per_s": batched, "speedup": batched / single}
+        one = rollouts_per_s(task, base, r, args.envs, 1, args.seconds)
+        lock = rollouts_per_s(task, base, r, args.envs, args.envs, args.seconds)
+        speedup = lock["per_s"] / one["per_s"]
+        bound = (one["sim_us"] + one["policy_us"]) / lock["sim_us"]
+        out[label] = {
+            "single_per_s": one["per_s"],
+            "batched_per_s": lock["per_s"],
+            "speedup": speedup,
+            "single_us_per_tick": {"sim": one["sim_us"], "policy": one["policy_us"]},
+            "batched_us_per_tick": {"sim": lock["sim_us"], "policy": lock["policy_us"]},
+            "speedup_bound": bound,
+        }
         print(
-            f"{task.name}, {label}: {single:.2f} rollouts/s one at a time, {batched:.2f} in lockstep of "
-            f"{args.envs} ({args.seconds:g} s each): {batched / single:.2f}x = "
-            f"{batched / single / GOAL:.2f} x the {GOAL:g}x goal"
+            f"{task.name}, {label}: {one['per_s']:.2f} rollouts/s one at a time, "
+            f"{lock['per_s']:.2f} in lockstep of {args.envs} ({args.seconds:g} s each): "
+            f"{speedup:.2f}x = {speedup / GOAL:.2f} x the {GOAL:g}x goal"
+        )
+        print(
+            f"  per episode tick: one at a time sim {one['sim_us']:.0f} us + policy "
+            f"{one['policy_us']:.0f} us; lockstep sim {lock['sim_us']:.0f} us + policy "
+            f"{lock['policy_us']:.0f} us; bound with free batched policies {bound:.2f}x"
         )
     return out
 

@@ -4,7 +4,8 @@
 
 - the closed simulated step's throughput vs raw ``mj_step`` (goal >= 0.5; bench_control.py);
 - evaluation rollouts per second, 16 episodes in lockstep vs one at a time (goal >= 4x;
-  bench_rollouts.py), on the gear and the book;
+  bench_rollouts.py), on the gear and the book, with the bound each episode's own loop puts on
+  it (what lockstep would give if batched policy calls cost nothing);
 - the compliant residual's batch-1 step vs its 20 ms budget, one thread (bench_policies.py).
 """
 
@@ -32,6 +33,9 @@ def main() -> dict:
         "closed_vs_raw_mj_step": control["closed_throughput_ratio_to_raw_mj_step"],
         "closed_vs_raw_ratio_to_goal": control["closed_vs_raw_ratio_to_50pct_target"],
         "rollouts": {t: {k: r[k]["speedup"] for k in r} for t, r in rollouts.items()},
+        "rollout_speedup_bound": {
+            t: {k: r[k]["speedup_bound"] for k in r} for t, r in rollouts.items()
+        },
         "residual_step_ms": res["step_batch1_s"] * 1e3,
         "residual_step_ratio_to_budget": res["step_ratio_to_budget_20ms"],
     }
@@ -45,6 +49,8 @@ def main() -> dict:
             f"base + residual {r['base+residual']:.2f}x = {r['base+residual'] / 4:.2f} x the "
             "4x goal"
         )
+        b = out["rollout_speedup_bound"][t]["base+residual"]
+        print(f"  (each episode's own loop bounds it at {b:.2f}x, even with free batched policies)")
     print(
         f"residual batch-1 step (mlp head, 1 thread): {out['residual_step_ms']:.2f} ms = "
         f"{out['residual_step_ratio_to_budget']:.3f} x the 20 ms budget"
