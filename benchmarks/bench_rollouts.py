@@ -7,7 +7,7 @@ cost of a network does not depend on its weights), alone and under a compliant r
 one after another (batch 1, what evaluation did before lockstep) and then all in one lockstep
 batch, in this one process with one torch thread. Prints rollouts/s of each and the speed-up
 as a ratio to the 4x goal of issue 18 (at 16 environments). Worker processes multiply both
-by the cores on top (``crdagger evaluate --workers``). Lockstep batches the networks only:
+by the cores on top (``crdagger eval --workers``). Lockstep batches the networks only:
 each episode's physics and controller still cost what they cost alone, so the speed-up is
 bounded by the share of a rollout that is inference, which a task with many contacts (the
 meshing gear's teeth) makes smaller. Hence the split it also prints, per episode tick: the

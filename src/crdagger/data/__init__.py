@@ -2,13 +2,13 @@
 
 Collection code::
 
-    store = EpisodeStore.create("data/gear.zarr", task="gear_insertion")   # or .open(path)
+    store = EpisodeStore.create("data/gear.zarr", task="gear-insert")   # or .open(path)
     with store.writer() as w:                       # exclusive lock for this process
         with w.begin() as rec:                      # one episode, invisible until commit
             rec.append("robot", t, pose_meas=..., twist_meas=..., pose_cmd=..., pose_ref=...,
                        wrench_wrist=..., wrench_contact=...)
             rec.append("buttons", t, state=1)
-            rec.commit(EpisodeMeta(task="gear_insertion", correction_mode="delta", success=True))
+            rec.commit(EpisodeMeta(task="gear-insert", correction_mode="delta", success=True))
 
 Training code::
 
