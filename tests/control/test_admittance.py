@@ -247,3 +247,35 @@ def test_pose_buffer_interpolates_and_replaces_chunks():
     buf.clear()
     with pytest.raises(LookupError):
         buf.at(0.0)
+
+
+def test_pose_buffer_reads_each_change_not_a_kept_segment():
+    """``at`` keeps the segment it last read: every change of the buffer (a re-plan over the
+    same times, an append, the oldest entry dropped, a clear) must be read anew, bit for bit
+    what interpolating the stored poses gives."""
+    from crdagger.control.buffer import interpolate_pose
+
+    rng = np.random.default_rng(0)
+
+    def pose():
+        T = T0.copy()
+        T[:3, :3] = exp_so3(rng.normal(size=3) * 0.3)
+        T[:3, 3] += rng.normal(size=3) * 0.05
+        return T
+
+    buf = TimedPoseBuffer(capacity=3)
+    P = [pose() for _ in range(3)]
+    for i, T in enumerate(P):
+        buf.append(float(i), T)
+    np.testing.assert_array_equal(buf.at(0.25), interpolate_pose(P[0], P[1], 0.25))
+    Q = [pose(), pose()]  # a re-plan over the same times: the segment [0, 1] is new
+    buf.replace_from(np.array([1.0, 2.0]), np.stack(Q))
+    np.testing.assert_array_equal(buf.at(0.25), interpolate_pose(P[0], Q[0], 0.25))
+    R = pose()  # over capacity: [0, 1] drops out, index 1 is now the segment [1, 2]
+    buf.append(3.0, R)
+    np.testing.assert_array_equal(buf.at(1.5), interpolate_pose(Q[0], Q[1], 0.5))
+    np.testing.assert_array_equal(buf.at(2.5), interpolate_pose(Q[1], R, 0.5))
+    buf.clear()
+    buf.append(0.0, P[2])
+    buf.append(1.0, P[0])
+    np.testing.assert_array_equal(buf.at(0.5), interpolate_pose(P[2], P[0], 0.5))

@@ -20,6 +20,9 @@ class TimedPoseBuffer:
     ``at(t)`` interpolates linearly in position and geodesically in rotation, and clamps outside
     the stored range (a policy that stops sending commands holds its last pose). A bounded
     ``capacity`` keeps it a ring: the oldest entries are dropped first.
+
+    The controller reads it every 2 ms and a segment spans a base step (100 ms), so ``at``
+    keeps the segment it last read (:func:`pose_segment`) until the buffer changes.
     """
 
     def __init__(self, capacity: int = 4096):
@@ -28,6 +31,9 @@ class TimedPoseBuffer:
         self.capacity = capacity
         self._t: list[float] = []
         self._T: list[np.ndarray] = []
+        self._version = 0  # bumped by every change: a cached segment of another version is stale
+        self._seg_key: tuple[int, int] | None = None
+        self._seg: tuple | None = None
 
     def __len__(self) -> int:
         return len(self._t)
@@ -40,6 +46,7 @@ class TimedPoseBuffer:
         """Drop every command (take-over mode clears the buffer at button-down)."""
         self._t.clear()
         self._T.clear()
+        self._version += 1
 
     def append(self, t: float, T: np.ndarray) -> None:
         T = np.asarray(T, dtype=float)
@@ -51,6 +58,7 @@ class TimedPoseBuffer:
         self._T.append(T.copy())
         if len(self._t) > self.capacity:
             del self._t[0], self._T[0]
+        self._version += 1
 
     def replace_from(self, times: np.ndarray, poses: np.ndarray) -> None:
         """Replace everything at or after ``times[0]`` with a new chunk (a base re-plan)."""
@@ -62,6 +70,7 @@ class TimedPoseBuffer:
             )
         k = bisect.bisect_left(self._t, float(times[0]))
         del self._t[k:], self._T[k:]
+        self._version += 1
         for t, T in zip(times, poses, strict=True):
             self.append(float(t), T)
 
@@ -74,20 +83,36 @@ class TimedPoseBuffer:
             return self._T[0].copy()
         if k == len(self._t):
             return self._T[-1].copy()
+        if self._seg_key != (self._version, k):
+            self._seg = pose_segment(self._T[k - 1], self._T[k])
+            self._seg_key = (self._version, k)
         t0, t1 = self._t[k - 1], self._t[k]
-        return interpolate_pose(self._T[k - 1], self._T[k], (t - t0) / (t1 - t0))
+        return pose_on_segment(self._seg, (t - t0) / (t1 - t0))
+
+
+def pose_segment(T0: np.ndarray, T1: np.ndarray) -> tuple:
+    """What interpolating from ``T0`` to ``T1`` needs at every fraction: both positions, the
+    start rotation and the rotation vector between them (computed once per segment)."""
+    R0 = T0[:3, :3]
+    return T0[:3, 3].tolist(), T1[:3, 3].tolist(), R0, log_so3(R0.T @ T1[:3, :3]).tolist()
+
+
+def pose_on_segment(segment: tuple, s: float) -> np.ndarray:
+    """``(4, 4)`` pose a fraction ``s`` along a :func:`pose_segment` (a new array). Read every
+    control tick (the buffer, the residual's frames), so 3-vectors are plain floats; the matrix
+    products stay numpy's."""
+    p0, p1, R0, w = segment
+    out = _EYE4.copy()
+    r = 1.0 - s
+    out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
+    out[:3, :3] = R0 @ exp_so3((s * w[0], s * w[1], s * w[2]))
+    return out
 
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
     """``(4, 4)`` pose a fraction ``s`` of the way from ``T0`` to ``T1``: linear in position,
-    geodesic in rotation (a new array). Read every control tick (the buffer, the residual's
-    frames), so 3-vectors are plain floats; the matrix products stay numpy's."""
-    out = _EYE4.copy()
-    p0, p1, r = T0[:3, 3].tolist(), T1[:3, 3].tolist(), 1.0 - s
-    out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
-    w = log_so3(T0[:3, :3].T @ T1[:3, :3]).tolist()
-    out[:3, :3] = T0[:3, :3] @ exp_so3((s * w[0], s * w[1], s * w[2]))
-    return out
+    geodesic in rotation (a new array)."""
+    return pose_on_segment(pose_segment(T0, T1), s)
 
 
 def lookahead_delta(

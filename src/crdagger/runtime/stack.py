@@ -28,7 +28,7 @@ import numpy as np
 
 from crdagger import geometry
 from crdagger.control import TimedPoseBuffer
-from crdagger.control.buffer import interpolate_pose
+from crdagger.control.buffer import pose_on_segment, pose_segment
 from crdagger.sim.tasks.base import Policy
 
 
@@ -119,6 +119,8 @@ class PolicyStack(Policy):
             self._res_t = -np.inf
             self._res_delta = np.broadcast_to(np.eye(4), (g.horizon, 4, 4)).copy()
             self._res_wrench = np.zeros((g.horizon, 6))
+            self._res_seg_key: tuple[int, int] | None = None  # (residual call, frame) of _res_seg
+            self._res_seg = None
         self._w_ref = np.zeros(6)
         # A base with force input: its wrench window, filled with the wrench at the start (as
         # the training samples repeat the episode's first row).
@@ -217,11 +219,13 @@ class PolicyStack(Policy):
         i0 = int(j)
         i1 = min(i0 + 1, g.horizon - 1)
         a = j - i0
-        D = (
-            self._res_delta[i0]
-            if a == 0.0 or i0 == i1
-            else interpolate_pose(self._res_delta[i0], self._res_delta[i1], a)
-        )
+        if a == 0.0 or i0 == i1:
+            D = self._res_delta[i0]
+        else:  # ten ticks share a pair of frames: its segment is computed once
+            if self._res_seg_key != (self.n_residual_calls, i0):
+                self._res_seg = pose_segment(self._res_delta[i0], self._res_delta[i1])
+                self._res_seg_key = (self.n_residual_calls, i0)
+            D = pose_on_segment(self._res_seg, a)
         w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
         self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
         return T_base @ D, self._w_ref
