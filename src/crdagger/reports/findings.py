@@ -173,6 +173,10 @@ _S7 = "docs/training.md, session 7 (the belt's 405-demo base, deployment-case co
 _S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case corrections), not regenerated"
 _S9_BOOK = "docs/training.md, session 9 (README-size book base), not regenerated"
 _S9 = "docs/training.md, session 9 (the cable's 200-demo base, deployment-case corrections), not regenerated"
+_S10 = "docs/training.md, session 10 (bases on 20 / 50 / 150 gear demos), not regenerated"
+_S10_BOOK = (
+    "docs/training.md, session 10 (README-size book bases on 40 / 50 demos), not regenerated"
+)
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -322,17 +326,29 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         ),
     },
     "base-quality": {
-        "book-flip": Recorded(
-            (8, 60),
-            (3, 60),
+        "gear-insert": Recorded(
+            (13, 60),
+            (6, 60),
             3,
-            _S6_BOOK,
-            0.08,
-            (0.0, 0.17),
-            note="the weakest base that could gain (5%) vs its residual; bases of 0% / 5% / 42% "
-            "gain +0 / +8 [+0, +17] / +42 [+30, +53]: helps from 5%, shown from 42%, no level "
-            "between",
-            reproduces="tie within CI",
+            _S10,
+            0.117,
+            (-0.017, 0.25),
+            note="the weakest base (10%) vs its residual; bases of 10% / 17% / 20% (20 / 50 / 150 "
+            "demos) gain +12 [-2, +25] / +32 [+17, +45] / +0 [-13, +13]: the gain does not follow "
+            "base success (the 150-demo base's residual loses alignments it gains later)",
+            reproduces="no",
+        ),
+        "book-flip": Recorded(
+            (29, 60),
+            (5, 60),
+            3,
+            _S10_BOOK,
+            0.40,
+            (0.283, 0.517),
+            note="the weakest base (8%, 40 demos) vs its residual; 40 / 50 demos: bases of 8% / 18% "
+            "gain +40 [+28, +52] / +52 [+40, +65]; session 6's 15 / 30 / 60 demos: 0% / 5% / 42% "
+            "gained +0 / +8 [+0, +17] / +42: helps from 5-8%, below the paper's 10-20%",
+            reproduces="yes",
         ),
     },
     "heads-flow": {"book-flip": Recorded((18, 20), (16, 20), 1, _S3_TRAIN)},
