@@ -335,7 +335,8 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             (-0.017, 0.25),
             note="the weakest base (10%) vs its residual; bases of 10% / 17% / 20% (20 / 50 / 150 "
             "demos) gain +12 [-2, +25] / +32 [+17, +45] / +0 [-13, +13]: the gain does not follow "
-            "base success (the 150-demo base's residual loses alignments it gains later)",
+            "base success (the 150-demo base's residual aligns over the axis less often than its "
+            "base: 27% vs 43%)",
             reproduces="no",
         ),
         "book-flip": Recorded(
