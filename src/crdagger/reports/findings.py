@@ -174,6 +174,7 @@ _S8 = "docs/training.md, session 8 (the belt's 405-demo base, deployment-case co
 _S9_BOOK = "docs/training.md, session 9 (README-size book base), not regenerated"
 _S9 = "docs/training.md, session 9 (the cable's 200-demo base, deployment-case corrections), not regenerated"
 _S10 = "docs/training.md, session 10 (bases on 20 / 50 / 150 gear demos), not regenerated"
+_S10_BS = "docs/training.md, session 10 (README-size book base, 3 seeds), not regenerated"
 _S10_BOOK = (
     "docs/training.md, session 10 (README-size book bases on 40 / 50 demos), not regenerated"
 )
@@ -256,14 +257,14 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     },
     "batch-size": {
         "book-flip": Recorded(
-            (17, 20),
-            (13, 20),
-            1,
-            _S9_BOOK,
-            0.20,
-            (0.05, 0.40),
-            note="one batch 85%, newest-batch-only small batches 65%, cumulative small batches "
-            "90% (vs one batch +5 [+0, +15]); base 30%",
+            (55, 60),
+            (50, 60),
+            3,
+            _S10_BS,
+            0.083,
+            (0.0, 0.167),
+            note="one batch 92%, newest-batch-only small batches 83% (6 wins / 1 loss; per seed "
+            "85/85, 95/90, 95/75%), base 40%; session 9's one seed on another base: -20 [-40, -5]",
         ),
     },
     "multi-batch": {
