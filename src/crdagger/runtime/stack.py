@@ -119,8 +119,7 @@ class PolicyStack(Policy):
             self._res_t = -np.inf
             self._res_delta = np.broadcast_to(np.eye(4), (g.horizon, 4, 4)).copy()
             self._res_wrench = np.zeros((g.horizon, 6))
-            self._res_seg_key: tuple[int, int] | None = None  # (residual call, frame) of _res_seg
-            self._res_seg = None
+            self._res_segs: list = [None] * (g.horizon - 1)  # the frames' segments, as used
         self._w_ref = np.zeros(6)
         # A base with force input: its wrench window, filled with the wrench at the start (as
         # the training samples repeat the episode's first row).
@@ -201,6 +200,7 @@ class PolicyStack(Policy):
 
     def _take_residual(self, t_s: float, deltas: np.ndarray, wrenches: np.ndarray) -> None:
         self._res_delta, self._res_wrench = deltas, wrenches
+        self._res_segs = [None] * (len(deltas) - 1)
         self._res_t = t_s
         self.n_residual_calls += 1
         self.residual_log.append(
@@ -222,10 +222,10 @@ class PolicyStack(Policy):
         if a == 0.0 or i0 == i1:
             D = self._res_delta[i0]
         else:  # ten ticks share a pair of frames: its segment is computed once
-            if self._res_seg_key != (self.n_residual_calls, i0):
-                self._res_seg = pose_segment(self._res_delta[i0], self._res_delta[i1])
-                self._res_seg_key = (self.n_residual_calls, i0)
-            D = pose_on_segment(self._res_seg, a)
+            seg = self._res_segs[i0]
+            if seg is None:
+                seg = self._res_segs[i0] = pose_segment(self._res_delta[i0], self._res_delta[i1])
+            D = pose_on_segment(seg, a)
         w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
         self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
         return T_base @ D, self._w_ref
