@@ -9,7 +9,7 @@ arithmetic below).
 
 The last bits of a small matrix product depend on the CPU: OpenBLAS, numpy and torch each pick
 SIMD kernels at run time (with or without fused multiply-adds), so the same code gave other
-digests on an AVX-512 machine than on an AVX2 one. The episodes therefore run in a subprocess
+digests on this project's AVX2 machine than on the earlier ones (most likely AVX-512). The episodes therefore run in a subprocess
 with every library on its portable kernels (``PORTABLE_ARITHMETIC``): the same bits on any
 x86-64 CPU. What the digests guard is the code's own order of operations.
 
@@ -63,7 +63,7 @@ RUNS = {
 # History: computed on commit 8d4a77a, before the speed work of issue 18, with each machine's
 # own kernels; the robot streams of the episodes without a human updated when wrench_contact
 # became wrist - handle there too, and the book-flip meta digests when each case recorded its
-# books' covers (issue 15). Those digests held on an AVX-512 machine only. Recomputed on
+# books' covers (issue 15). Those digests held on the earlier machines only (most likely AVX-512). Recomputed on
 # 7bb50d3 in PORTABLE_ARITHMETIC (session 10: on an AVX2 machine the same code gave other
 # digests), so the same bits on any x86-64 CPU; 7bb50d3 had kept every digest of 8d4a77a where
 # nothing was meant to change.
@@ -176,11 +176,8 @@ def portable_digests() -> dict[str, list[dict[str, str]]]:
         pytest.skip(
             f"the recorded digests are x86-64's portable arithmetic, not {platform.machine()}'s"
         )
-    tests = Path(__file__).resolve().parents[1]
-    env = {**os.environ, **PORTABLE_ARITHMETIC, "PYTHONPATH": str(tests)}
-    done = subprocess.run(
-        [sys.executable, __file__], env=env, capture_output=True, text=True, timeout=900
-    )
+    # The script re-executes itself in PORTABLE_ARITHMETIC (see its __main__).
+    done = subprocess.run([sys.executable, __file__], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-4000:]
     return json.loads(done.stdout)
 
@@ -192,7 +189,7 @@ def test_recorded_streams_are_bit_identical_for_the_same_seeds(label, portable_d
 
 if __name__ == "__main__":
     if any(os.environ.get(k) != v for k, v in PORTABLE_ARITHMETIC.items()):
-        # Started by hand: again in the portable arithmetic (the libraries read it at load).
+        # Again in the portable arithmetic (the libraries read it when they load).
         tests = str(Path(__file__).resolve().parents[1])
         env = {**os.environ, **PORTABLE_ARITHMETIC, "PYTHONPATH": tests}
         os.execve(sys.executable, [sys.executable, __file__], env)
