@@ -27,12 +27,20 @@ from typing import Protocol
 
 import numpy as np
 
-from crdagger import geometry
+from crdagger import geometry, native
 from crdagger.control.so3 import exp_so3, log_so3
 from crdagger.sim.scene import SERVO_JOINTS
 
 _EYE4 = np.eye(4)
 _TWIST_ORDER = np.array([3, 4, 5, 0, 1, 2])  # MuJoCo's [rot, lin] -> our [lin, rot]
+
+# The servo's state, one float64 array shared by both implementations of its period (the
+# compiled one in src/crdagger/_native.c and :func:`_servo_python`): offsets of the servo pose
+# (4x4), joint targets, feed-forward gains, actuator ids, lag step, control period and the
+# flange in the TCP frame (4x4).
+SV_S, SV_QT, SV_FF, SV_ACT, SV_A, SV_DT, SV_F, SV_SIZE = 0, 16, 22, 28, 34, 35, 36, 52
+# A F/T sensor's readout parameters (:func:`_wrench_python`): offsets.
+SN_FADR, SN_TADR, SN_SITE, SN_BODY, SN_MASS, SN_G, SN_W, SN_SIZE = 0, 1, 2, 3, 4, 5, 8, 44
 
 
 class Robot(Protocol):
@@ -196,10 +204,31 @@ class SimRobot:
         # Mass properties below each sensor, for gravity compensation (a real F/T is biased).
         self._m_wrist = float(m.body_subtreemass[self._tool])
         self._m_handle = float(m.body_subtreemass[self._handle])
-        self._q_target = [0.0] * 6
+        sv = self._sv = np.zeros(SV_SIZE)
+        lag = self.servo.lag_s
+        sv[SV_FF : SV_FF + 6] = self._ff
+        sv[SV_ACT : SV_ACT + 6] = self._act
+        sv[SV_A] = 1.0 if lag <= 0 else self.dt_s / (lag + self.dt_s)
+        sv[SV_DT] = self.dt_s
+        sv[SV_F : SV_F + 16] = self._T_tcp_flange.ravel()
+        self._servo_T = sv[SV_S : SV_S + 16].reshape(4, 4)  # views into the state
+        self._q_target = sv[SV_QT : SV_QT + 6]
+        self._servo_T[:] = T_w_tcp
+        self._sn_wrist = self._sensor_params(
+            self._wf, self._wt, self._wrist_site, self._tool, self._m_wrist, self._W_tcp_wrist
+        )
+        self._sn_handle = self._sensor_params(
+            self._hf, self._ht, self._handle_site, self._handle, self._m_handle, self._W_tcp_handle
+        )
+        # The kernels, and views of the arrays they read (mjData's buffers never move).
+        self._servo_period = native.pick("servo_step", _servo_python)
+        self._sensor_wrench = native.pick("sensor_wrench", _wrench_python)
+        d = self.data
+        self._ctrl, self._sensordata = d.ctrl, d.sensordata
+        self._site_xmat, self._site_xpos = d.site_xmat, d.site_xpos
+        self._subtree_com = d.subtree_com
         self._queue: deque[np.ndarray] = deque()
         self._delay_steps = int(round(self.servo.latency_s / self.dt_s))
-        self._servo_T = T_w_tcp.copy()
         self._last_cmd = T_w_tcp.copy()
         self._human_world = np.zeros(6)
         self._vel6 = np.zeros(6)
@@ -237,6 +266,13 @@ class SimRobot:
         T_tcp_site = geometry.relative(T_w_tcp, self._site_pose(site))
         return geometry.adjoint(geometry.invert(T_tcp_site)).T
 
+    def _sensor_params(self, f_adr, t_adr, site, body, mass, W) -> np.ndarray:
+        P = np.zeros(SN_SIZE)
+        P[[SN_FADR, SN_TADR, SN_SITE, SN_BODY, SN_MASS]] = f_adr, t_adr, site, body, mass
+        P[SN_G : SN_G + 3] = self._g
+        P[SN_W : SN_W + 36] = W.ravel()
+        return P
+
     @property
     def time_s(self) -> float:
         return float(self.data.time)
@@ -245,22 +281,8 @@ class SimRobot:
     def _joint_targets(self, T_world_tcp: np.ndarray, q_prev) -> list[float]:
         """Joint values placing the TCP at ``T_world_tcp``: flange position and Ry·Rx·Rz angles
         (closed form), each angle unwrapped to the branch nearest ``q_prev``."""
-        T = (T_world_tcp @ self._T_tcp_flange).tolist()
-        a = math.atan2(T[0][2], T[2][2])
-        b = math.asin(min(1.0, max(-1.0, -T[1][2])))
-        c = math.atan2(T[1][0], T[1][1])
-        # Plain floats: the operations of numpy's ``p + (q - p + pi) % 2pi - pi`` (Python's
-        # float % is numpy's remainder), so the same bits without numpy's per-call overhead.
-        p3, p4, p5 = q_prev[3], q_prev[4], q_prev[5]
-        pi, two_pi = math.pi, 2.0 * math.pi
-        return [
-            T[0][3],
-            T[1][3],
-            T[2][3],
-            p3 + (a - p3 + pi) % two_pi - pi,
-            p4 + (b - p4 + pi) % two_pi - pi,
-            p5 + (c - p5 + pi) % two_pi - pi,
-        ]
+        T = _mm4(np.asarray(T_world_tcp, dtype=float).tolist(), self._T_tcp_flange.tolist())
+        return _angles(T, q_prev)
 
     def reset(self, T_world_tcp: np.ndarray) -> None:
         """Place the arm at a TCP pose at rest and clear the command queue."""
@@ -269,10 +291,10 @@ class SimRobot:
         self.data.qpos[self._qadr] = q
         self.data.qvel[self._vadr] = 0.0
         self.data.ctrl[self._act] = q
-        self._q_target = q
+        self._q_target[:] = q
         self._queue.clear()
         self._steps = self._last_release = 0
-        self._servo_T = T_world_tcp.copy()
+        self._servo_T[:] = T_world_tcp
         self._last_cmd = T_world_tcp.copy()
         self._human_world[:] = 0.0
         self.data.xfrc_applied[self._handle] = 0.0
@@ -313,23 +335,7 @@ class SimRobot:
             target = self._queue.popleft()[1]
         self._steps += 1
         if target is not None:
-            lag = self.servo.lag_s
-            a = 1.0 if lag <= 0 else self.dt_s / (lag + self.dt_s)
-            S = self._servo_T
-            # Plain floats where numpy would work on 3 or 6 values (the same operations in the
-            # same order, so the same bits); the matrix products stay numpy's.
-            s, g = S[:3, 3].tolist(), target[:3, 3].tolist()
-            S[:3, 3] = [
-                s[0] + a * (g[0] - s[0]),
-                s[1] + a * (g[1] - s[1]),
-                s[2] + a * (g[2] - s[2]),
-            ]
-            w = log_so3(S[:3, :3].T @ target[:3, :3]).tolist()
-            S[:3, :3] = S[:3, :3] @ exp_so3((a * w[0], a * w[1], a * w[2]))
-            q = self._joint_targets(S, self._q_target)
-            qp, ff, dt = self._q_target, self._ff, self.dt_s
-            self.data.ctrl[self._act] = [q[i] + ff[i] * (q[i] - qp[i]) / dt for i in range(6)]
-            self._q_target = q
+            self._servo_period(self._sv, target, self._ctrl)
         for _ in range(self.substeps):
             self._mj.mj_step(self.model, self.data)
         # No mj_forward here, on purpose: mj_step evaluates kinematics and sensors at the
@@ -354,36 +360,16 @@ class SimRobot:
         )
         return self._vel6[_TWIST_ORDER]
 
-    def _external(
-        self, f_adr: int, t_adr: int, site: int, body: int, mass: float, W: np.ndarray
-    ) -> np.ndarray:
-        d = self.data
-        R = d.site_xmat[site].reshape(3, 3)
-        mg = (R.T @ self._g).tolist()  # the subtree's weight in the site frame, times m below
-        mg = [mass * mg[0], mass * mg[1], mass * mg[2]]
-        c = (R.T @ (d.subtree_com[body] - d.site_xpos[site])).tolist()
-        f0, f1, f2 = d.sensordata[f_adr : f_adr + 3].tolist()
-        t0, t1, t2 = d.sensordata[t_adr : t_adr + 3].tolist()
-        # The sensor reads what the parent exerts on the subtree: -(m g) - F_ext at rest.
-        # Plain floats, the cross product by hand (np.cross costs ~15 µs, a tenth of the whole
-        # control step); the same operations as numpy's, so the same bits.
-        w = np.array(
-            [
-                -f0 - mg[0],
-                -f1 - mg[1],
-                -f2 - mg[2],
-                -t0 - (c[1] * mg[2] - c[2] * mg[1]),
-                -t1 - (c[2] * mg[0] - c[0] * mg[2]),
-                -t2 - (c[0] * mg[1] - c[1] * mg[0]),
-            ]
+    def _external(self, params: np.ndarray) -> np.ndarray:
+        out = np.empty(6)
+        self._sensor_wrench(
+            params, self._sensordata, self._site_xmat, self._site_xpos, self._subtree_com, out
         )
-        return W @ w
+        return out
 
     def wrist_wrench(self) -> np.ndarray:
         """External wrench on the tool (contact + human) ``(6,)``, TCP frame, about the TCP."""
-        w = self._external(
-            self._wf, self._wt, self._wrist_site, self._tool, self._m_wrist, self._W_tcp_wrist
-        )
+        w = self._external(self._sn_wrist)
         return w if self.faults is None else self._faulty(w)
 
     def _faulty(self, w: np.ndarray) -> np.ndarray:
@@ -408,9 +394,7 @@ class SimRobot:
 
     def handle_wrench(self) -> np.ndarray:
         """The human's wrench alone ``(6,)``, TCP frame, about the TCP (the handle sensor)."""
-        return self._external(
-            self._hf, self._ht, self._handle_site, self._handle, self._m_handle, self._W_tcp_handle
-        )
+        return self._external(self._sn_handle)
 
     def applied_human_wrench(self) -> np.ndarray:
         """Ground truth of the human's push ``(6,)``, TCP frame, about the TCP (for analysis;
@@ -430,3 +414,107 @@ class SimRobot:
     def contact_wrench(self) -> np.ndarray:
         """Contact wrench = wrist - handle ``(6,)``, TCP frame: the residual's force input."""
         return self.wrist_wrench() - self.handle_wrench()
+
+
+# -- the Python references of the compiled kernels (crdagger._native) -------------------------
+# Plain floats where numpy would work on 3 to 36 values: the compiled port does the same
+# operations in the same order, so both give the same bits (tests/control/test_native.py).
+def _mm4(A, B):
+    """A @ B of 4x4 nested lists, each entry summed over k = 0..3 in order (the order of
+    numpy's portable dgemm, so the same bits as the numpy product this replaced there)."""
+    return [
+        [Ai[0] * B[0][j] + Ai[1] * B[1][j] + Ai[2] * B[2][j] + Ai[3] * B[3][j] for j in range(4)]
+        for Ai in A
+    ]
+
+
+def _mm3(A, B):
+    return [
+        [A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)]
+        for i in range(3)
+    ]
+
+
+def _mtm3(A, B):
+    """A^T B of the upper-left 3x3 blocks."""
+    return [
+        [A[0][i] * B[0][j] + A[1][i] * B[1][j] + A[2][i] * B[2][j] for j in range(3)]
+        for i in range(3)
+    ]
+
+
+def _angles(T, q_prev) -> list[float]:
+    """Flange position and Ry·Rx·Rz angles of the flange pose ``T`` (nested lists), each angle
+    unwrapped to the branch nearest ``q_prev``."""
+    a = math.atan2(T[0][2], T[2][2])
+    b = math.asin(min(1.0, max(-1.0, -T[1][2])))
+    c = math.atan2(T[1][0], T[1][1])
+    # Plain floats: the operations of numpy's ``p + (q - p + pi) % 2pi - pi`` (Python's
+    # float % is numpy's remainder).
+    p3, p4, p5 = q_prev[3], q_prev[4], q_prev[5]
+    pi, two_pi = math.pi, 2.0 * math.pi
+    return [
+        T[0][3],
+        T[1][3],
+        T[2][3],
+        p3 + (a - p3 + pi) % two_pi - pi,
+        p4 + (b - p4 + pi) % two_pi - pi,
+        p5 + (c - p5 + pi) % two_pi - pi,
+    ]
+
+
+def _servo_python(sv: np.ndarray, target: np.ndarray, ctrl: np.ndarray) -> None:
+    """One period of the servo on its state ``sv`` (``SV_*``): the first-order lag towards
+    ``target``, then the joint targets with velocity feed-forward written into ``ctrl``."""
+    s = sv.tolist()
+    a, dt = s[SV_A], s[SV_DT]
+    S = [s[0:4], s[4:8], s[8:12], s[12:16]]
+    g = np.asarray(target, dtype=float).tolist()
+    for i in range(3):
+        S[i][3] = S[i][3] + a * (g[i][3] - S[i][3])
+    w = log_so3(np.array(_mtm3(S, g))).tolist()
+    R = _mm3(S, exp_so3((a * w[0], a * w[1], a * w[2])).tolist())
+    for i in range(3):
+        S[i][:3] = R[i]
+    F = s[SV_F : SV_F + 16]
+    q_prev = s[SV_QT : SV_QT + 6]
+    q = _angles(_mm4(S, [F[0:4], F[4:8], F[8:12], F[12:16]]), q_prev)
+    ff = s[SV_FF : SV_FF + 6]
+    for i, act in enumerate(s[SV_ACT : SV_ACT + 6]):
+        ctrl[int(act)] = q[i] + ff[i] * (q[i] - q_prev[i]) / dt
+    sv[SV_S : SV_S + 16] = S[0] + S[1] + S[2] + S[3]
+    sv[SV_QT : SV_QT + 6] = q
+
+
+def _wrench_python(P, sensordata, site_xmat, site_xpos, subtree_com, out) -> None:
+    """The external wrench on the subtree below a F/T site into ``out`` ``(6,)``: the reading,
+    gravity compensated, mapped to the TCP by ``W`` (parameters ``P``, offsets ``SN_*``)."""
+    p = P.tolist()
+    fa, ta, site, body = int(p[SN_FADR]), int(p[SN_TADR]), int(p[SN_SITE]), int(p[SN_BODY])
+    mass, g = p[SN_MASS], p[SN_G : SN_G + 3]
+    R = site_xmat[site].reshape(3, 3).tolist()
+    mg = [R[0][i] * g[0] + R[1][i] * g[1] + R[2][i] * g[2] for i in range(3)]
+    mg = [mass * mg[0], mass * mg[1], mass * mg[2]]  # the subtree's weight in the site frame
+    d = (subtree_com[body] - site_xpos[site]).tolist()
+    c = [R[0][i] * d[0] + R[1][i] * d[1] + R[2][i] * d[2] for i in range(3)]
+    f0, f1, f2 = sensordata[fa : fa + 3].tolist()
+    t0, t1, t2 = sensordata[ta : ta + 3].tolist()
+    # The sensor reads what the parent exerts on the subtree: -(m g) - F_ext at rest.
+    w = [
+        -f0 - mg[0],
+        -f1 - mg[1],
+        -f2 - mg[2],
+        -t0 - (c[1] * mg[2] - c[2] * mg[1]),
+        -t1 - (c[2] * mg[0] - c[0] * mg[2]),
+        -t2 - (c[0] * mg[1] - c[1] * mg[0]),
+    ]
+    W = p[SN_W : SN_W + 36]
+    out[:] = [
+        W[6 * i] * w[0]
+        + W[6 * i + 1] * w[1]
+        + W[6 * i + 2] * w[2]
+        + W[6 * i + 3] * w[3]
+        + W[6 * i + 4] * w[4]
+        + W[6 * i + 5] * w[5]
+        for i in range(6)
+    ]
