@@ -356,10 +356,39 @@ static PyObject *sensor_wrench(PyObject *self, PyObject *args) {
     return res;
 }
 
+/* frame_pose(xmat (n x 9), xpos (n x 3), index, out (16)): the 4x4 pose of frame ``index``. */
+static PyObject *frame_pose(PyObject *self, PyObject *args) {
+    Py_buffer xm, xp, ob;
+    Py_ssize_t i;
+    if (!PyArg_ParseTuple(args, "y*y*nw*", &xm, &xp, &i, &ob)) return NULL;
+    PyObject *res = NULL;
+    if (i < 0) {
+        PyErr_SetString(PyExc_ValueError, "index must be >= 0");
+    } else if (check(&xm, 9 * (i + 1), "xmat") && check(&xp, 3 * (i + 1), "xpos") &&
+               check(&ob, 16, "out")) {
+        const double *R = (const double *)xm.buf + 9 * i, *x = (const double *)xp.buf + 3 * i;
+        double *T = ob.buf;
+        for (int r = 0; r < 3; r++) {
+            T[4 * r] = R[3 * r];
+            T[4 * r + 1] = R[3 * r + 1];
+            T[4 * r + 2] = R[3 * r + 2];
+            T[4 * r + 3] = x[r];
+        }
+        T[12] = T[13] = T[14] = 0.0;
+        T[15] = 1.0;
+        res = Py_NewRef(Py_None);
+    }
+    PyBuffer_Release(&xm);
+    PyBuffer_Release(&xp);
+    PyBuffer_Release(&ob);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"adm_step", adm_step, METH_VARARGS, "One admittance step (see admittance._step_python)."},
     {"servo_step", servo_step, METH_VARARGS, "One servo period (see robot._servo_python)."},
     {"sensor_wrench", sensor_wrench, METH_VARARGS, "F/T readout (see robot._wrench_python)."},
+    {"frame_pose", frame_pose, METH_VARARGS, "A frame's 4x4 pose (see robot._pose_python)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -31,7 +31,6 @@ from crdagger import geometry, native
 from crdagger.control.so3 import exp_so3, log_so3
 from crdagger.sim.scene import SERVO_JOINTS
 
-_EYE4 = np.eye(4)
 _TWIST_ORDER = np.array([3, 4, 5, 0, 1, 2])  # MuJoCo's [rot, lin] -> our [lin, rot]
 
 # The servo's state, one float64 array shared by both implementations of its period (the
@@ -223,6 +222,7 @@ class SimRobot:
         # The kernels, and views of the arrays they read (mjData's buffers never move).
         self._servo_period = native.pick("servo_step", _servo_python)
         self._sensor_wrench = native.pick("sensor_wrench", _wrench_python)
+        self._frame_pose = native.pick("frame_pose", _pose_python)
         d = self.data
         self._ctrl, self._sensordata = d.ctrl, d.sensordata
         self._site_xmat, self._site_xpos = d.site_xmat, d.site_xpos
@@ -256,9 +256,8 @@ class SimRobot:
         return T
 
     def _site_pose(self, sid: int) -> np.ndarray:
-        T = _EYE4.copy()  # a copy of a constant is faster than np.eye (read every tick)
-        T[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
-        T[:3, 3] = self.data.site_xpos[sid]
+        T = np.empty((4, 4))
+        _pose_python(self.data.site_xmat, self.data.site_xpos, sid, T)
         return T
 
     def _wrench_map(self, site: int, T_w_tcp: np.ndarray) -> np.ndarray:
@@ -347,7 +346,9 @@ class SimRobot:
     # -- feedback ------------------------------------------------------------------------
     def tcp_pose(self) -> np.ndarray:
         """Measured TCP pose ``T_world_tcp`` ``(4, 4)``."""
-        return self._site_pose(self._tcp)
+        T = np.empty((4, 4))
+        self._frame_pose(self._site_xmat, self._site_xpos, self._tcp, T)
+        return T
 
     def servo_pose(self) -> np.ndarray:
         """Where the servo is currently driving the TCP (after latency and lag)."""
@@ -484,6 +485,13 @@ def _servo_python(sv: np.ndarray, target: np.ndarray, ctrl: np.ndarray) -> None:
         ctrl[int(act)] = q[i] + ff[i] * (q[i] - q_prev[i]) / dt
     sv[SV_S : SV_S + 16] = S[0] + S[1] + S[2] + S[3]
     sv[SV_QT : SV_QT + 6] = q
+
+
+def _pose_python(xmat, xpos, i: int, out) -> None:
+    """The 4x4 pose of frame ``i`` (rows of ``xmat`` (n, 9) and ``xpos`` (n, 3)) into ``out``."""
+    out[:3, :3] = xmat[i].reshape(3, 3)
+    out[:3, 3] = xpos[i]
+    out[3] = (0.0, 0.0, 0.0, 1.0)
 
 
 def _wrench_python(P, sensordata, site_xmat, site_xpos, subtree_com, out) -> None:
