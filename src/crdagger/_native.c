@@ -3,14 +3,15 @@
  *
  * Why: in Python these three cost ~55 µs of a ~80 µs closed control step whose physics
  * (mj_step) takes ~9 µs (benchmarks/bench_control.py). Each function here is a line-by-line
- * port of its Python reference (crdagger.control.admittance._step_python,
- * crdagger.sim.robot._servo_python, crdagger.sim.robot._wrench_python): the same float
+ * port of its Python reference (crdagger.control.admittance._step_python, the _*_python
+ * functions of crdagger.sim.robot and crdagger.control.buffer): the same float
  * operations in the same order, on the same libm, built without FMA contraction
  * (-ffp-contract=off) and without builtins (no sin/cos -> sincos fusion), so both give the
  * same bits; tests/control/test_native.py checks that on every path. Edit both together.
  *
  * State lives in float64 arrays owned by Python (offsets in crdagger.control.admittance and
- * crdagger.sim.robot); arguments are contiguous buffers whose sizes are checked here.
+ * crdagger.sim.robot); every argument must be a C-contiguous float64 buffer of at least its
+ * size, checked here (anything else raises TypeError, BufferError or ValueError).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -116,6 +117,8 @@ static void mtv3(const double *A, const double *x, double *y) {
     for (int i = 0; i < 3; i++) y[i] = A[i] * x[0] + A[3 + i] * x[1] + A[6 + i] * x[2];
 }
 
+/* Buffers: every argument must be a C-contiguous float64 buffer (numpy arrays are) of at
+ * least the size given; anything else raises, so nothing is ever misread. */
 static int check(Py_buffer *b, Py_ssize_t n, const char *name) {
     if (b->len < n * (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "%s: need %zd float64 values, got %zd bytes", name, n,
@@ -123,6 +126,36 @@ static int check(Py_buffer *b, Py_ssize_t n, const char *name) {
         return 0;
     }
     return 1;
+}
+
+static int get(PyObject *o, Py_buffer *b, int writable, const char *name) {
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                     (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return 0;
+    const char *f = b->format ? b->format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') f++;
+    if (b->itemsize != 8 || f[0] != 'd' || f[1] != 0) {
+        PyErr_Format(PyExc_TypeError, "%s must be float64, got format '%s'", name, b->format);
+        PyBuffer_Release(b);
+        return 0;
+    }
+    return 1;
+}
+
+/* Acquire n buffers (flags[i] 'w' writable, 'r' read-only) or none, raising. */
+static int get_all(PyObject *const *objs, Py_buffer *bufs, const char *flags, const char *const *names,
+                   int n) {
+    for (int i = 0; i < n; i++) {
+        if (!get(objs[i], &bufs[i], flags[i] == 'w', names[i])) {
+            for (int j = 0; j < i; j++) PyBuffer_Release(&bufs[j]);
+            return 0;
+        }
+    }
+    return 1;
+}
+
+static void release_all(Py_buffer *bufs, int n) {
+    for (int i = 0; i < n; i++) PyBuffer_Release(&bufs[i]);
 }
 
 /* adm_step(state, T_ref (16), w_ext (6), w_ref (6), T_out (16)) -> code
@@ -247,18 +280,16 @@ static int adm_step_c(double *st, const double *T, const double *we, const doubl
 }
 
 static PyObject *adm_step(PyObject *self, PyObject *args) {
-    Py_buffer st, T, we, wr, out;
-    if (!PyArg_ParseTuple(args, "w*y*y*y*w*", &st, &T, &we, &wr, &out)) return NULL;
+    static const char *const names[] = {"state", "T_ref", "wrench_ext", "wrench_ref", "T_out"};
+    PyObject *o[5];
+    Py_buffer b[5];
+    if (!PyArg_ParseTuple(args, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4])) return NULL;
+    if (!get_all(o, b, "wrrrw", names, 5)) return NULL;
     PyObject *res = NULL;
-    if (check(&st, A_SIZE, "state") && check(&T, 16, "T_ref") && check(&we, 6, "wrench_ext") &&
-        check(&wr, 6, "wrench_ref") && check(&out, 16, "T_out"))
-        res = PyLong_FromLong(
-            adm_step_c(st.buf, T.buf, we.buf, wr.buf, out.buf));
-    PyBuffer_Release(&st);
-    PyBuffer_Release(&T);
-    PyBuffer_Release(&we);
-    PyBuffer_Release(&wr);
-    PyBuffer_Release(&out);
+    if (check(&b[0], A_SIZE, names[0]) && check(&b[1], 16, names[1]) && check(&b[2], 6, names[2]) &&
+        check(&b[3], 6, names[3]) && check(&b[4], 16, names[4]))
+        res = PyLong_FromLong(adm_step_c(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf));
+    release_all(b, 5);
     return res;
 }
 
@@ -296,39 +327,47 @@ static void servo_c(double *st, const double *g, double *ctrl, Py_ssize_t nu) {
 }
 
 static PyObject *servo_step(PyObject *self, PyObject *args) {
-    Py_buffer st, g, ctrl;
-    if (!PyArg_ParseTuple(args, "w*y*w*", &st, &g, &ctrl)) return NULL;
+    static const char *const names[] = {"state", "target", "ctrl"};
+    PyObject *o[3];
+    Py_buffer b[3];
+    if (!PyArg_ParseTuple(args, "OOO", &o[0], &o[1], &o[2])) return NULL;
+    if (!get_all(o, b, "wrw", names, 3)) return NULL;
     PyObject *res = NULL;
-    if (check(&st, S_SIZE, "state") && check(&g, 16, "target")) {
-        servo_c(st.buf, g.buf, ctrl.buf, ctrl.len / (Py_ssize_t)sizeof(double));
+    if (check(&b[0], S_SIZE, names[0]) && check(&b[1], 16, names[1])) {
+        servo_c(b[0].buf, b[1].buf, b[2].buf, b[2].len / (Py_ssize_t)sizeof(double));
         res = Py_NewRef(Py_None);
     }
-    PyBuffer_Release(&st);
-    PyBuffer_Release(&g);
-    PyBuffer_Release(&ctrl);
+    release_all(b, 3);
     return res;
 }
 
 /* sensor_wrench(params, sensordata, site_xmat, site_xpos, subtree_com, out (6)): the
  * external wrench on the subtree below a F/T site, gravity compensated, mapped by W. */
 static PyObject *sensor_wrench(PyObject *self, PyObject *args) {
-    Py_buffer pb, sd, xm, xp, sc, ob;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*w*", &pb, &sd, &xm, &xp, &sc, &ob)) return NULL;
+    static const char *const names[] = {"params", "sensordata", "site_xmat", "site_xpos",
+                                        "subtree_com", "out"};
+    PyObject *o[6];
+    Py_buffer b[6];
+    if (!PyArg_ParseTuple(args, "OOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5])) return NULL;
+    if (!get_all(o, b, "rrrrrw", names, 6)) return NULL;
+    Py_buffer *pb = &b[0], *sd = &b[1], *xm = &b[2], *xp = &b[3], *sc = &b[4], *ob = &b[5];
     PyObject *res = NULL;
-    if (check(&pb, N_SIZE, "params") && check(&ob, 6, "out")) {
-        const double *P = pb.buf;
+    if (check(pb, N_SIZE, "params") && check(ob, 6, "out")) {
+        const double *P = pb->buf;
         Py_ssize_t fa = (Py_ssize_t)P[N_FADR], ta = (Py_ssize_t)P[N_TADR];
         Py_ssize_t site = (Py_ssize_t)P[N_SITE], body = (Py_ssize_t)P[N_BODY];
-        if (check(&sd, (fa > ta ? fa : ta) + 3, "sensordata") &&
-            check(&xm, 9 * (site + 1), "site_xmat") && check(&xp, 3 * (site + 1), "site_xpos") &&
-            check(&sc, 3 * (body + 1), "subtree_com")) {
-            const double *R = (const double *)xm.buf + 9 * site;
-            const double *f = (const double *)sd.buf + fa, *t = (const double *)sd.buf + ta;
-            const double *x = (const double *)xp.buf + 3 * site;
-            const double *com = (const double *)sc.buf + 3 * body;
+        if (fa < 0 || ta < 0 || site < 0 || body < 0) {
+            PyErr_SetString(PyExc_ValueError, "params: negative sensor, site or body index");
+        } else if (check(sd, (fa > ta ? fa : ta) + 3, "sensordata") &&
+            check(xm, 9 * (site + 1), "site_xmat") && check(xp, 3 * (site + 1), "site_xpos") &&
+            check(sc, 3 * (body + 1), "subtree_com")) {
+            const double *R = (const double *)xm->buf + 9 * site;
+            const double *f = (const double *)sd->buf + fa, *t = (const double *)sd->buf + ta;
+            const double *x = (const double *)xp->buf + 3 * site;
+            const double *com = (const double *)sc->buf + 3 * body;
             const double *W = P + N_W;
             double mass = P[N_MASS], mg[3], d[3], c[3], w[6];
-            double *out = ob.buf;
+            double *out = ob->buf;
             mtv3(R, P + N_G, mg);
             for (int i = 0; i < 3; i++) mg[i] = mass * mg[i];
             for (int i = 0; i < 3; i++) d[i] = com[i] - x[i];
@@ -347,27 +386,27 @@ static PyObject *sensor_wrench(PyObject *self, PyObject *args) {
             res = Py_NewRef(Py_None);
         }
     }
-    PyBuffer_Release(&pb);
-    PyBuffer_Release(&sd);
-    PyBuffer_Release(&xm);
-    PyBuffer_Release(&xp);
-    PyBuffer_Release(&sc);
-    PyBuffer_Release(&ob);
+    release_all(b, 6);
     return res;
 }
 
 /* frame_pose(xmat (n x 9), xpos (n x 3), index, out (16)): the 4x4 pose of frame ``index``. */
 static PyObject *frame_pose(PyObject *self, PyObject *args) {
-    Py_buffer xm, xp, ob;
+    static const char *const names[] = {"xmat", "xpos", "out"};
+    PyObject *o[3];
+    Py_buffer b[3];
     Py_ssize_t i;
-    if (!PyArg_ParseTuple(args, "y*y*nw*", &xm, &xp, &i, &ob)) return NULL;
-    PyObject *res = NULL;
+    if (!PyArg_ParseTuple(args, "OOnO", &o[0], &o[1], &i, &o[2])) return NULL;
     if (i < 0) {
         PyErr_SetString(PyExc_ValueError, "index must be >= 0");
-    } else if (check(&xm, 9 * (i + 1), "xmat") && check(&xp, 3 * (i + 1), "xpos") &&
-               check(&ob, 16, "out")) {
-        const double *R = (const double *)xm.buf + 9 * i, *x = (const double *)xp.buf + 3 * i;
-        double *T = ob.buf;
+        return NULL;
+    }
+    if (!get_all(o, b, "rrw", names, 3)) return NULL;
+    PyObject *res = NULL;
+    if (check(&b[0], 9 * (i + 1), names[0]) && check(&b[1], 3 * (i + 1), names[1]) &&
+        check(&b[2], 16, names[2])) {
+        const double *R = (const double *)b[0].buf + 9 * i, *x = (const double *)b[1].buf + 3 * i;
+        double *T = b[2].buf;
         for (int r = 0; r < 3; r++) {
             T[4 * r] = R[3 * r];
             T[4 * r + 1] = R[3 * r + 1];
@@ -378,9 +417,59 @@ static PyObject *frame_pose(PyObject *self, PyObject *args) {
         T[15] = 1.0;
         res = Py_NewRef(Py_None);
     }
-    PyBuffer_Release(&xm);
-    PyBuffer_Release(&xp);
-    PyBuffer_Release(&ob);
+    release_all(b, 3);
+    return res;
+}
+
+/* segment_pose(segment (18: R0, p0, p1, w), s, out (16)): the pose a fraction s along a
+ * control.buffer.pose_segment: linear in position, R0 exp(s w) in rotation. */
+static PyObject *segment_pose(PyObject *self, PyObject *args) {
+    static const char *const names[] = {"segment", "out"};
+    PyObject *o[2];
+    Py_buffer b[2];
+    double s;
+    if (!PyArg_ParseTuple(args, "OdO", &o[0], &s, &o[1])) return NULL;
+    if (!get_all(o, b, "rw", names, 2)) return NULL;
+    PyObject *res = NULL;
+    if (check(&b[0], 18, names[0]) && check(&b[1], 16, names[1])) {
+        const double *g = b[0].buf, *R0 = g, *p0 = g + 9, *p1 = g + 12, *w = g + 15;
+        double *T = b[1].buf, E[9], R[9], r = 1.0 - s;
+        exp3(s * w[0], s * w[1], s * w[2], E);
+        mm3(R0, 3, E, 3, R);
+        for (int i = 0; i < 3; i++) {
+            T[4 * i] = R[3 * i];
+            T[4 * i + 1] = R[3 * i + 1];
+            T[4 * i + 2] = R[3 * i + 2];
+            T[4 * i + 3] = r * p0[i] + s * p1[i];
+        }
+        T[12] = T[13] = T[14] = 0.0;
+        T[15] = 1.0;
+        res = Py_NewRef(Py_None);
+    }
+    release_all(b, 2);
+    return res;
+}
+
+/* compose(A (16), B (16), out (16)): out = A B of 4x4 transforms, each entry summed over
+ * k = 0..3 in order. */
+static PyObject *compose(PyObject *self, PyObject *args) {
+    static const char *const names[] = {"A", "B", "out"};
+    PyObject *o[3];
+    Py_buffer b[3];
+    if (!PyArg_ParseTuple(args, "OOO", &o[0], &o[1], &o[2])) return NULL;
+    if (!get_all(o, b, "rrw", names, 3)) return NULL;
+    PyObject *res = NULL;
+    if (check(&b[0], 16, names[0]) && check(&b[1], 16, names[1]) && check(&b[2], 16, names[2])) {
+        const double *A = b[0].buf, *B = b[1].buf;
+        double C[16], *out = b[2].buf;
+        for (int i = 0; i < 4; i++)
+            for (int j = 0; j < 4; j++)
+                C[4 * i + j] = A[4 * i] * B[j] + A[4 * i + 1] * B[4 + j] + A[4 * i + 2] * B[8 + j] +
+                               A[4 * i + 3] * B[12 + j];
+        for (int i = 0; i < 16; i++) out[i] = C[i];
+        res = Py_NewRef(Py_None);
+    }
+    release_all(b, 3);
     return res;
 }
 
@@ -389,6 +478,8 @@ static PyMethodDef methods[] = {
     {"servo_step", servo_step, METH_VARARGS, "One servo period (see robot._servo_python)."},
     {"sensor_wrench", sensor_wrench, METH_VARARGS, "F/T readout (see robot._wrench_python)."},
     {"frame_pose", frame_pose, METH_VARARGS, "A frame's 4x4 pose (see robot._pose_python)."},
+    {"segment_pose", segment_pose, METH_VARARGS, "A pose along a segment (buffer.segment_pose_python)."},
+    {"compose", compose, METH_VARARGS, "A @ B of 4x4 transforms (see buffer.compose_python)."},
     {NULL, NULL, 0, NULL},
 };
 

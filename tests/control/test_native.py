@@ -188,6 +188,27 @@ def test_frame_pose_is_the_same_on_both():
         assert a[3].tolist() == [0.0, 0.0, 0.0, 1.0] and a[1, 3] == xp[i, 1]
 
 
+def test_segment_pose_and_compose_are_bit_identical():
+    """The policy stack's per-tick interpolation (the buffered plan, the residual's frames)."""
+    from crdagger.control import buffer
+
+    rng = np.random.default_rng(8)
+    for k in range(300):
+        T0, T1 = _pose(rng), _pose(rng, 0.05, 0.3 if k % 10 else 3.1)
+        seg = buffer.pose_segment(T0, T1)
+        for s in (0.0, rng.uniform(), 1.0):
+            a, b = np.empty((4, 4)), np.empty((4, 4))
+            _native.segment_pose(seg, s, a)
+            buffer.segment_pose_python(seg, s, b)
+            assert a.tobytes() == b.tobytes()
+        a, b = np.empty((4, 4)), np.empty((4, 4))
+        _native.compose(T0, T1, a)
+        buffer.compose_python(T0, T1, b)
+        assert a.tobytes() == b.tobytes()
+        np.testing.assert_allclose(a, T0 @ T1, atol=1e-12)
+    np.testing.assert_allclose(buffer.pose_on_segment(seg, 1.0), T1, atol=1e-9)
+
+
 def test_kernels_refuse_short_buffers_with_a_clear_error():
     with pytest.raises(ValueError, match="T_ref: need 16 float64 values"):
         _native.adm_step(np.zeros(adm.ST_SIZE), np.eye(3), np.zeros(6), np.zeros(6), np.eye(4))
@@ -195,6 +216,15 @@ def test_kernels_refuse_short_buffers_with_a_clear_error():
         _native.servo_step(np.zeros(10), np.eye(4), np.zeros(6))
     with pytest.raises(ValueError, match="xmat: need 27"):
         _native.frame_pose(np.zeros((2, 9)), np.zeros((3, 3)), 2, np.empty((4, 4)))
+    # Another dtype, or a view that is not contiguous, is refused rather than misread.
+    with pytest.raises(TypeError, match="B must be float64"):
+        _native.compose(np.eye(4), np.eye(4, dtype=np.float32), np.empty((4, 4)))
+    with pytest.raises((BufferError, ValueError)):
+        _native.compose(np.eye(8)[::2, ::2], np.eye(4), np.empty((4, 4)))
+    with pytest.raises(ValueError, match="negative"):
+        P = np.zeros(rb.SN_SIZE)
+        P[rb.SN_SITE] = -1
+        _native.sensor_wrench(P, np.zeros(9), np.zeros(9), np.zeros(3), np.zeros(3), np.empty(6))
 
 
 @pytest.mark.parametrize(
@@ -229,3 +259,29 @@ def test_whole_episodes_are_bit_identical(task_name, mode, faults, monkeypatch):
             assert v.tobytes() == reference.streams[s][f].tobytes(), f"{s}/{f} differs"
     if mode == "delta" and faults is None:
         assert compiled.streams["buttons"]["t"].size > 0  # the human did correct
+
+
+def test_a_policy_stack_episode_is_bit_identical(monkeypatch):
+    """The path evaluation spends its time in: a seeded base + residual stack on the gear
+    (the buffered plan's and the residual frames' interpolation, composed every tick)."""
+    from rollouts import tiny_stack, tiny_stack_models
+
+    from crdagger.runtime.episode import RuntimeConfig, run_episode
+    from crdagger.sim.tasks import get_task
+
+    task = get_task("gear-insert-nomesh")
+    base, residual = tiny_stack_models(task)
+
+    def run():
+        stack = tiny_stack(base, residual, base_seed=1, residual_seed=4, seed=3)
+        return run_episode(
+            task, task.test_case(0), stack, seed=3, config=RuntimeConfig(duration_s=2.0)
+        )
+
+    compiled = run()
+    monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
+    reference = run()
+    assert set(compiled.streams) >= {"residual", "base_commands"}
+    for s, fields in compiled.streams.items():
+        for f, v in fields.items():
+            assert v.tobytes() == reference.streams[s][f].tobytes(), f"{s}/{f} differs"

@@ -8,10 +8,8 @@ import bisect
 
 import numpy as np
 
-from crdagger import geometry
+from crdagger import geometry, native
 from crdagger.control.so3 import exp_so3, log_so3
-
-_EYE4 = np.eye(4)
 
 
 class TimedPoseBuffer:
@@ -33,7 +31,8 @@ class TimedPoseBuffer:
         self._T: list[np.ndarray] = []
         self._version = 0  # bumped by every change: a cached segment of another version is stale
         self._seg_key: tuple[int, int] | None = None
-        self._seg: tuple | None = None
+        self._seg: np.ndarray | None = None
+        self._segment_pose = native.pick("segment_pose", segment_pose_python)
 
     def __len__(self) -> int:
         return len(self._t)
@@ -87,26 +86,56 @@ class TimedPoseBuffer:
             self._seg = pose_segment(self._T[k - 1], self._T[k])
             self._seg_key = (self._version, k)
         t0, t1 = self._t[k - 1], self._t[k]
-        return pose_on_segment(self._seg, (t - t0) / (t1 - t0))
+        out = np.empty((4, 4))
+        self._segment_pose(self._seg, (t - t0) / (t1 - t0), out)
+        return out
 
 
-def pose_segment(T0: np.ndarray, T1: np.ndarray) -> tuple:
-    """What interpolating from ``T0`` to ``T1`` needs at every fraction: both positions, the
-    start rotation and the rotation vector between them (computed once per segment)."""
+def pose_segment(T0: np.ndarray, T1: np.ndarray) -> np.ndarray:
+    """What interpolating from ``T0`` to ``T1`` needs at every fraction, computed once per
+    segment: ``(18,)`` = the start rotation (row-major), both positions and the rotation
+    vector between the rotations."""
     R0 = T0[:3, :3]
-    return T0[:3, 3].tolist(), T1[:3, 3].tolist(), R0, log_so3(R0.T @ T1[:3, :3]).tolist()
+    return np.concatenate(
+        [R0.ravel(), T0[:3, 3], T1[:3, 3], log_so3(R0.T @ T1[:3, :3])], dtype=float
+    )
 
 
-def pose_on_segment(segment: tuple, s: float) -> np.ndarray:
-    """``(4, 4)`` pose a fraction ``s`` along a :func:`pose_segment` (a new array). Read every
-    control tick (the buffer, the residual's frames), so 3-vectors are plain floats; the matrix
-    products stay numpy's."""
-    p0, p1, R0, w = segment
-    out = _EYE4.copy()
-    r = 1.0 - s
-    out[:3, 3] = [r * p0[0] + s * p1[0], r * p0[1] + s * p1[1], r * p0[2] + s * p1[2]]
-    out[:3, :3] = R0 @ exp_so3((s * w[0], s * w[1], s * w[2]))
+def pose_on_segment(segment: np.ndarray, s: float) -> np.ndarray:
+    """``(4, 4)`` pose a fraction ``s`` along a :func:`pose_segment` (a new array)."""
+    out = np.empty((4, 4))
+    native.pick("segment_pose", segment_pose_python)(segment, s, out)
     return out
+
+
+def segment_pose_python(segment: np.ndarray, s: float, out: np.ndarray) -> None:
+    """The Python reference of the compiled ``segment_pose`` (read every control tick by the
+    buffer and the residual's frames): linear in position, ``R0 exp(s w)`` in rotation, into
+    ``out``; plain floats, each product summed in order, as the compiled port."""
+    g = segment.tolist()
+    R0, p0, p1, w = g[0:9], g[9:12], g[12:15], g[15:18]
+    E = exp_so3((s * w[0], s * w[1], s * w[2])).tolist()
+    r = 1.0 - s
+    out[:3] = [
+        [
+            R0[3 * i] * E[0][0] + R0[3 * i + 1] * E[1][0] + R0[3 * i + 2] * E[2][0],
+            R0[3 * i] * E[0][1] + R0[3 * i + 1] * E[1][1] + R0[3 * i + 2] * E[2][1],
+            R0[3 * i] * E[0][2] + R0[3 * i + 1] * E[1][2] + R0[3 * i + 2] * E[2][2],
+            r * p0[i] + s * p1[i],
+        ]
+        for i in range(3)
+    ]
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+
+
+def compose_python(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
+    """``out = A @ B`` of 4x4 transforms, each entry summed over k = 0..3 in order (the
+    Python reference of the compiled ``compose``; numpy's portable dgemm sums in this order)."""
+    a, b = A.tolist(), B.tolist()
+    out[:] = [
+        [ai[0] * b[0][j] + ai[1] * b[1][j] + ai[2] * b[2][j] + ai[3] * b[3][j] for j in range(4)]
+        for ai in a
+    ]
 
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:

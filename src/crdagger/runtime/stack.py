@@ -26,9 +26,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from crdagger import geometry
+from crdagger import geometry, native
 from crdagger.control import TimedPoseBuffer
-from crdagger.control.buffer import pose_on_segment, pose_segment
+from crdagger.control.buffer import compose_python, pose_segment, segment_pose_python
 from crdagger.sim.tasks.base import Policy
 
 
@@ -120,6 +120,8 @@ class PolicyStack(Policy):
             self._res_delta = np.broadcast_to(np.eye(4), (g.horizon, 4, 4)).copy()
             self._res_wrench = np.zeros((g.horizon, 6))
             self._res_segs: list = [None] * (g.horizon - 1)  # the frames' segments, as used
+            self._segment_pose = native.pick("segment_pose", segment_pose_python)
+            self._compose = native.pick("compose", compose_python)
         self._w_ref = np.zeros(6)
         # A base with force input: its wrench window, filled with the wrench at the start (as
         # the training samples repeat the episode's first row).
@@ -225,10 +227,13 @@ class PolicyStack(Policy):
             seg = self._res_segs[i0]
             if seg is None:
                 seg = self._res_segs[i0] = pose_segment(self._res_delta[i0], self._res_delta[i1])
-            D = pose_on_segment(seg, a)
+            D = np.empty((4, 4))
+            self._segment_pose(seg, a, D)
         w0, w1, b = self._res_wrench[i0].tolist(), self._res_wrench[i1].tolist(), 1 - a
         self._w_ref[:] = [b * w0[i] + a * w1[i] for i in range(6)]  # 6 floats: no numpy
-        return T_base @ D, self._w_ref
+        out = np.empty((4, 4))
+        self._compose(T_base, D, out)
+        return out, self._w_ref
 
     def streams(self) -> dict[str, dict[str, np.ndarray]]:
         """``base_commands`` and ``residual`` streams for the episode store."""
