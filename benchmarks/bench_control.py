@@ -6,6 +6,8 @@ Prints, for the admittance step alone and for the closed simulated step (servo +
 sensors + controller), the time per step as a fraction of the 2 ms real-time budget (target
 ≤ 1% for the admittance step), the real-time factor (target ≥ 20x), and the closed step's
 throughput as a ratio to raw ``mj_step`` on the same scene (target ≥ 50%).
+``compiled_kernels`` is 1 where the compiled kernels ran (``crdagger._native``), 0 where the
+Python references did (not built, or ``CRDAGGER_PURE_PYTHON=1``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import mujoco
 import numpy as np
 from timing import best_of
 
+from crdagger import native
 from crdagger.control import AdmittanceController
 from crdagger.sim.robot import SimRobot
 from crdagger.sim.scene import SceneSpec, build_model
@@ -74,6 +77,7 @@ def main() -> dict:
         "closed_throughput_ratio_to_raw_mj_step": t_raw / t_closed,
         "closed_vs_raw_ratio_to_50pct_target": (t_raw / t_closed) / 0.5,
         "contacts_active": int(data.ncon),
+        "compiled_kernels": int(native.active()),
     }
     return res
 

@@ -39,6 +39,8 @@ def main() -> dict:
         "residual_step_ms": res["step_batch1_s"] * 1e3,
         "residual_step_ratio_to_budget": res["step_ratio_to_budget_20ms"],
     }
+    kernels = "compiled" if control["compiled_kernels"] else "Python references"
+    print(f"500 Hz kernels: {kernels}")
     print(
         f"closed step: {out['closed_vs_raw_mj_step']:.2f} of raw mj_step throughput = "
         f"{out['closed_vs_raw_ratio_to_goal']:.2f} x the 0.5 goal"

@@ -3,7 +3,8 @@ the package is installed), or their Python references where they were not built.
 
 Both give the same bits (tests/control/test_native.py), so which one runs changes only the
 speed. ``CRDAGGER_PURE_PYTHON=1`` forces the Python references (for that test, and to rule the
-compiled code out when something looks wrong). ``crdagger info`` says which one runs.
+compiled code out when something looks wrong). ``python benchmarks/bench_control.py`` says
+which ones ran.
 """
 
 from __future__ import annotations
