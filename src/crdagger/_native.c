@@ -120,7 +120,7 @@ static void mtv3(const double *A, const double *x, double *y) {
 /* Buffers: every argument must be a C-contiguous float64 buffer (numpy arrays are) of at
  * least the size given; anything else raises, so nothing is ever misread. */
 static int check(Py_buffer *b, Py_ssize_t n, const char *name) {
-    if (b->len < n * (Py_ssize_t)sizeof(double)) {
+    if (n < 0 || n > b->len / (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "%s: need %zd float64 values, got %zd bytes", name, n,
                      b->len);
         return 0;
@@ -135,7 +135,7 @@ static int get(PyObject *o, Py_buffer *b, int writable, const char *name) {
     const char *f = b->format ? b->format : "B";
     if (f[0] == '<' || f[0] == '=' || f[0] == '@') f++;
     if (b->itemsize != 8 || f[0] != 'd' || f[1] != 0) {
-        PyErr_Format(PyExc_TypeError, "%s must be float64, got format '%s'", name, b->format);
+        PyErr_Format(PyExc_TypeError, "%s must be float64, got format '%s'", name, f);
         PyBuffer_Release(b);
         return 0;
     }
@@ -151,6 +151,25 @@ static int get_all(PyObject *const *objs, Py_buffer *bufs, const char *flags, co
             return 0;
         }
     }
+    return 1;
+}
+
+/* A 4x4 transform argument must be shaped (4, 4), not merely 16 values long. */
+static int check44(Py_buffer *b, const char *name) {
+    if (b->ndim != 2 || b->shape[0] != 4 || b->shape[1] != 4) {
+        PyErr_Format(PyExc_ValueError, "%s must be a (4, 4) transform", name);
+        return 0;
+    }
+    return 1;
+}
+
+/* An index read from a float64 parameter array: a whole number in [0, 2^31). */
+static int index_of(double v, Py_ssize_t *out, const char *name) {
+    if (!(v >= 0.0 && v < 2147483648.0) || v != floor(v)) {
+        PyErr_Format(PyExc_ValueError, "params: %s index must be a whole number >= 0", name);
+        return 0;
+    }
+    *out = (Py_ssize_t)v;
     return 1;
 }
 
@@ -286,8 +305,8 @@ static PyObject *adm_step(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4])) return NULL;
     if (!get_all(o, b, "wrrrw", names, 5)) return NULL;
     PyObject *res = NULL;
-    if (check(&b[0], A_SIZE, names[0]) && check(&b[1], 16, names[1]) && check(&b[2], 6, names[2]) &&
-        check(&b[3], 6, names[3]) && check(&b[4], 16, names[4]))
+    if (check(&b[0], A_SIZE, names[0]) && check44(&b[1], names[1]) && check(&b[2], 6, names[2]) &&
+        check(&b[3], 6, names[3]) && check44(&b[4], names[4]))
         res = PyLong_FromLong(adm_step_c(b[0].buf, b[1].buf, b[2].buf, b[3].buf, b[4].buf));
     release_all(b, 5);
     return res;
@@ -333,7 +352,7 @@ static PyObject *servo_step(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OOO", &o[0], &o[1], &o[2])) return NULL;
     if (!get_all(o, b, "wrw", names, 3)) return NULL;
     PyObject *res = NULL;
-    if (check(&b[0], S_SIZE, names[0]) && check(&b[1], 16, names[1])) {
+    if (check(&b[0], S_SIZE, names[0]) && check44(&b[1], names[1])) {
         servo_c(b[0].buf, b[1].buf, b[2].buf, b[2].len / (Py_ssize_t)sizeof(double));
         res = Py_NewRef(Py_None);
     }
@@ -354,11 +373,10 @@ static PyObject *sensor_wrench(PyObject *self, PyObject *args) {
     PyObject *res = NULL;
     if (check(pb, N_SIZE, "params") && check(ob, 6, "out")) {
         const double *P = pb->buf;
-        Py_ssize_t fa = (Py_ssize_t)P[N_FADR], ta = (Py_ssize_t)P[N_TADR];
-        Py_ssize_t site = (Py_ssize_t)P[N_SITE], body = (Py_ssize_t)P[N_BODY];
-        if (fa < 0 || ta < 0 || site < 0 || body < 0) {
-            PyErr_SetString(PyExc_ValueError, "params: negative sensor, site or body index");
-        } else if (check(sd, (fa > ta ? fa : ta) + 3, "sensordata") &&
+        Py_ssize_t fa, ta, site, body;
+        if (index_of(P[N_FADR], &fa, "force sensor") && index_of(P[N_TADR], &ta, "torque sensor") &&
+            index_of(P[N_SITE], &site, "site") && index_of(P[N_BODY], &body, "body") &&
+            check(sd, (fa > ta ? fa : ta) + 3, "sensordata") &&
             check(xm, 9 * (site + 1), "site_xmat") && check(xp, 3 * (site + 1), "site_xpos") &&
             check(sc, 3 * (body + 1), "subtree_com")) {
             const double *R = (const double *)xm->buf + 9 * site;
@@ -397,14 +415,14 @@ static PyObject *frame_pose(PyObject *self, PyObject *args) {
     Py_buffer b[3];
     Py_ssize_t i;
     if (!PyArg_ParseTuple(args, "OOnO", &o[0], &o[1], &i, &o[2])) return NULL;
-    if (i < 0) {
-        PyErr_SetString(PyExc_ValueError, "index must be >= 0");
+    if (i < 0 || i >= 0x7fffffff) {
+        PyErr_SetString(PyExc_ValueError, "index must be in [0, 2^31)");
         return NULL;
     }
     if (!get_all(o, b, "rrw", names, 3)) return NULL;
     PyObject *res = NULL;
     if (check(&b[0], 9 * (i + 1), names[0]) && check(&b[1], 3 * (i + 1), names[1]) &&
-        check(&b[2], 16, names[2])) {
+        check44(&b[2], names[2])) {
         const double *R = (const double *)b[0].buf + 9 * i, *x = (const double *)b[1].buf + 3 * i;
         double *T = b[2].buf;
         for (int r = 0; r < 3; r++) {
@@ -431,7 +449,7 @@ static PyObject *segment_pose(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OdO", &o[0], &s, &o[1])) return NULL;
     if (!get_all(o, b, "rw", names, 2)) return NULL;
     PyObject *res = NULL;
-    if (check(&b[0], 18, names[0]) && check(&b[1], 16, names[1])) {
+    if (check(&b[0], 18, names[0]) && check44(&b[1], names[1])) {
         const double *g = b[0].buf, *R0 = g, *p0 = g + 9, *p1 = g + 12, *w = g + 15;
         double *T = b[1].buf, E[9], R[9], r = 1.0 - s;
         exp3(s * w[0], s * w[1], s * w[2], E);
@@ -459,7 +477,7 @@ static PyObject *compose(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OOO", &o[0], &o[1], &o[2])) return NULL;
     if (!get_all(o, b, "rrw", names, 3)) return NULL;
     PyObject *res = NULL;
-    if (check(&b[0], 16, names[0]) && check(&b[1], 16, names[1]) && check(&b[2], 16, names[2])) {
+    if (check44(&b[0], names[0]) && check44(&b[1], names[1]) && check44(&b[2], names[2])) {
         const double *A = b[0].buf, *B = b[1].buf;
         double C[16], *out = b[2].buf;
         for (int i = 0; i < 4; i++)

@@ -55,9 +55,12 @@ def _drive(a, b, refs, wrenches, wrench_refs):
 
 
 @pytest.mark.parametrize("law", ["eq1", "eq2"])
-def test_admittance_step_is_bit_identical_on_a_long_random_walk(law):
+def test_admittance_step_is_bit_identical_on_a_long_random_walk(law, monkeypatch):
     """1,200 steps of a wandering reference and wrench: springs and speeds saturate, the
     finite-difference v_ref is exercised, and R is re-orthonormalised twice."""
+    svd_calls = []
+    svd = np.linalg.svd
+    monkeypatch.setattr(np.linalg, "svd", lambda *a, **k: svd_calls.append(1) or svd(*a, **k))
     rng = np.random.default_rng(3)
     cfg = adm.AdmittanceConfig(law=law)
     a, b = _pair(cfg)
@@ -74,8 +77,8 @@ def test_admittance_step_is_bit_identical_on_a_long_random_walk(law):
     wrench_refs = [None if i % 3 else rng.normal(0, 3, 6) for i in range(1200)]
     _drive(a, b, refs, wrenches, wrench_refs)
     assert a.fault is None
-    s = a._st
-    assert s[adm.ST_STEPS] == 1200  # two re-orthonormalisations happened on the way
+    assert a._st[adm.ST_STEPS] == 1200
+    assert len(svd_calls) == 4  # at steps 500 and 1000, on each controller
 
 
 def test_admittance_clamps_jogging_and_large_rotations_are_bit_identical():
@@ -95,9 +98,12 @@ def test_admittance_clamps_jogging_and_large_rotations_are_bit_identical():
     _drive(a, b, [up] * 50, rng.normal(0, [10, 10, 10, 1, 1, 1], (50, 6)), [None] * 50)
     for c in (a, b):
         c.set_jogging(False)
-    flip = a.pose
-    flip[:3, :3] = flip[:3, :3] @ exp_so3([0.0, 0.0, np.pi - 2e-5])
-    _drive(a, b, [flip] * 20, np.zeros((20, 6)), [None] * 20)
+    for axis in [(0.0, 0.0, 1.0), *rng.normal(size=(8, 3))]:
+        # Almost pi about various axes: each branch of the axis choice, and its sign flip.
+        flip = a.pose
+        axis = np.asarray(axis) / np.linalg.norm(axis)
+        flip[:3, :3] = flip[:3, :3] @ exp_so3((np.pi - 2e-5) * axis)
+        _drive(a, b, [flip] * 5, np.zeros((5, 6)), [None] * 5)
     assert a.fault is None
 
 
@@ -210,21 +216,36 @@ def test_segment_pose_and_compose_are_bit_identical():
 
 
 def test_kernels_refuse_short_buffers_with_a_clear_error():
-    with pytest.raises(ValueError, match="T_ref: need 16 float64 values"):
-        _native.adm_step(np.zeros(adm.ST_SIZE), np.eye(3), np.zeros(6), np.zeros(6), np.eye(4))
+    with pytest.raises(ValueError, match="state: need 69 float64 values"):
+        _native.adm_step(np.zeros(10), np.eye(4), np.zeros(6), np.zeros(6), np.eye(4))
     with pytest.raises(ValueError, match="state: need 52"):
         _native.servo_step(np.zeros(10), np.eye(4), np.zeros(6))
     with pytest.raises(ValueError, match="xmat: need 27"):
         _native.frame_pose(np.zeros((2, 9)), np.zeros((3, 3)), 2, np.empty((4, 4)))
+    # Huge indices or sizes cannot wrap around the size checks.
+    with pytest.raises(ValueError, match="xmat: need"):
+        _native.frame_pose(np.zeros((4, 9)), np.zeros((4, 3)), 2**30, np.empty((4, 4)))
+    with pytest.raises(ValueError, match="index must be in"):
+        _native.frame_pose(np.zeros((4, 9)), np.zeros((4, 3)), 389999999999999999, np.empty((4, 4)))
+    P = np.zeros(rb.SN_SIZE)
+    for bad in (1e18, -1.0, 2.5, np.nan):
+        P[rb.SN_SITE] = bad
+        with pytest.raises(ValueError, match="site index must be a whole number"):
+            _native.sensor_wrench(
+                P, np.zeros(9), np.zeros(9), np.zeros(3), np.zeros(3), np.empty(6)
+            )
+    # A transform must be (4, 4), not merely 16 values.
+    with pytest.raises(ValueError, match="A must be a \\(4, 4\\) transform"):
+        _native.compose(np.zeros(16), np.eye(4), np.empty((4, 4)))
+    with pytest.raises(ValueError, match="T_ref must be a"):
+        _native.adm_step(
+            np.zeros(adm.ST_SIZE), np.zeros((4, 5)), np.zeros(6), np.zeros(6), np.eye(4)
+        )
     # Another dtype, or a view that is not contiguous, is refused rather than misread.
     with pytest.raises(TypeError, match="B must be float64"):
         _native.compose(np.eye(4), np.eye(4, dtype=np.float32), np.empty((4, 4)))
     with pytest.raises((BufferError, ValueError)):
         _native.compose(np.eye(8)[::2, ::2], np.eye(4), np.empty((4, 4)))
-    with pytest.raises(ValueError, match="negative"):
-        P = np.zeros(rb.SN_SIZE)
-        P[rb.SN_SITE] = -1
-        _native.sensor_wrench(P, np.zeros(9), np.zeros(9), np.zeros(3), np.zeros(3), np.empty(6))
 
 
 @pytest.mark.parametrize(
@@ -251,8 +272,11 @@ def test_whole_episodes_are_bit_identical(task_name, mode, faults, monkeypatch):
         collect(get_task(task_name), cfg, on_episode=lambda i, rec: recs.append(rec))
         return recs[0]
 
+    monkeypatch.delenv("CRDAGGER_PURE_PYTHON", raising=False)
+    assert native.active()
     compiled = run()
     monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
+    assert not native.active()
     reference = run()
     for s, fields in compiled.streams.items():
         for f, v in fields.items():
@@ -278,8 +302,11 @@ def test_a_policy_stack_episode_is_bit_identical(monkeypatch):
             task, task.test_case(0), stack, seed=3, config=RuntimeConfig(duration_s=2.0)
         )
 
+    monkeypatch.delenv("CRDAGGER_PURE_PYTHON", raising=False)
+    assert native.active()
     compiled = run()
     monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
+    assert not native.active()
     reference = run()
     assert set(compiled.streams) >= {"residual", "base_commands"}
     for s, fields in compiled.streams.items():

@@ -101,8 +101,9 @@ class AdmittanceConfig:
             "max_reference_jump_rad",
         ):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v}")
+            # (<= 1e100: the step compares squares, which must not overflow)
+            if not (math.isfinite(v) and 0 < v <= 1e100):
+                raise ValueError(f"{name} must be a positive number up to 1e100, got {v}")
         self.workspace_min_m = np.asarray(self.workspace_min_m, dtype=float)
         self.workspace_max_m = np.asarray(self.workspace_max_m, dtype=float)
         if self.workspace_min_m.shape != (3,) or self.workspace_max_m.shape != (3,):
@@ -150,6 +151,8 @@ class AdmittanceController:
 
     The step runs compiled (``crdagger._native``, built at install) where it was built, else
     in Python (:func:`_step_python`); both give the same bits (tests/control/test_native.py).
+    The config's period, law, gains and limits are read once, here (``set_gains`` and
+    ``set_jogging`` change the gains afterwards).
     """
 
     def __init__(self, config: AdmittanceConfig | None = None):

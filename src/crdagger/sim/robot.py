@@ -156,7 +156,11 @@ class ServoConfig:
 
 
 class SimRobot:
-    """MuJoCo implementation of :class:`Robot` on a scene from :mod:`crdagger.sim.scene`."""
+    """MuJoCo implementation of :class:`Robot` on a scene from :mod:`crdagger.sim.scene`.
+
+    The servo settings are read once, when it is built. The servo period, the F/T readout and
+    the TCP pose run compiled (``crdagger._native``) where that was built, else as their
+    Python references below; both give the same bits (tests/control/test_native.py)."""
 
     def __init__(self, model, data=None, servo: ServoConfig | None = None):
         import mujoco
