@@ -119,6 +119,18 @@ static void mtv3(const double *A, const double *x, double *y) {
 
 /* Buffers: every argument must be a C-contiguous float64 buffer (numpy arrays are) of at
  * least the size given; anything else raises, so nothing is ever misread. */
+/* T (4x4 row-major) = [R x; 0 0 0 1]. */
+static void put_pose(double *T, const double *R, const double *x) {
+    for (int r = 0; r < 3; r++) {
+        T[4 * r] = R[3 * r];
+        T[4 * r + 1] = R[3 * r + 1];
+        T[4 * r + 2] = R[3 * r + 2];
+        T[4 * r + 3] = x[r];
+    }
+    T[12] = T[13] = T[14] = 0.0;
+    T[15] = 1.0;
+}
+
 static int check(Py_buffer *b, Py_ssize_t n, const char *name) {
     if (n < 0 || n > b->len / (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "%s: need %zd float64 values, got %zd bytes", name, n,
@@ -289,12 +301,7 @@ static int adm_step_c(double *st, const double *T, const double *we, const doubl
     mm3(R, 3, E, 3, Rn);
     for (int i = 0; i < 9; i++) R[i] = Rn[i];
     st[A_STEPS] += 1.0;
-    for (int i = 0; i < 3; i++) {
-        out[4 * i] = R[3 * i];
-        out[4 * i + 1] = R[3 * i + 1];
-        out[4 * i + 2] = R[3 * i + 2];
-        out[4 * i + 3] = p[i];
-    }
+    put_pose(out, R, p);
     return fmod(st[A_STEPS], 500.0) == 0.0 ? -1 : 0;
 }
 
@@ -423,16 +430,7 @@ static PyObject *frame_pose(PyObject *self, PyObject *args) {
     PyObject *res = NULL;
     if (check(&b[0], 9 * (i + 1), names[0]) && check(&b[1], 3 * (i + 1), names[1]) &&
         check44(&b[2], names[2])) {
-        const double *R = (const double *)b[0].buf + 9 * i, *x = (const double *)b[1].buf + 3 * i;
-        double *T = b[2].buf;
-        for (int r = 0; r < 3; r++) {
-            T[4 * r] = R[3 * r];
-            T[4 * r + 1] = R[3 * r + 1];
-            T[4 * r + 2] = R[3 * r + 2];
-            T[4 * r + 3] = x[r];
-        }
-        T[12] = T[13] = T[14] = 0.0;
-        T[15] = 1.0;
+        put_pose(b[2].buf, (const double *)b[0].buf + 9 * i, (const double *)b[1].buf + 3 * i);
         res = Py_NewRef(Py_None);
     }
     release_all(b, 3);
@@ -451,17 +449,11 @@ static PyObject *segment_pose(PyObject *self, PyObject *args) {
     PyObject *res = NULL;
     if (check(&b[0], 18, names[0]) && check44(&b[1], names[1])) {
         const double *g = b[0].buf, *R0 = g, *p0 = g + 9, *p1 = g + 12, *w = g + 15;
-        double *T = b[1].buf, E[9], R[9], r = 1.0 - s;
+        double E[9], R[9], x[3], r = 1.0 - s;
         exp3(s * w[0], s * w[1], s * w[2], E);
         mm3(R0, 3, E, 3, R);
-        for (int i = 0; i < 3; i++) {
-            T[4 * i] = R[3 * i];
-            T[4 * i + 1] = R[3 * i + 1];
-            T[4 * i + 2] = R[3 * i + 2];
-            T[4 * i + 3] = r * p0[i] + s * p1[i];
-        }
-        T[12] = T[13] = T[14] = 0.0;
-        T[15] = 1.0;
+        for (int i = 0; i < 3; i++) x[i] = r * p0[i] + s * p1[i];
+        put_pose(b[1].buf, R, x);
         res = Py_NewRef(Py_None);
     }
     release_all(b, 2);

@@ -248,6 +248,22 @@ def test_kernels_refuse_short_buffers_with_a_clear_error():
         _native.compose(np.eye(8)[::2, ::2], np.eye(4), np.empty((4, 4)))
 
 
+def _on_both(run, monkeypatch):
+    """``run()`` on the compiled kernels, then on the Python references: every stream of the
+    two recordings must have the same bytes. Returns the compiled run's recording."""
+    monkeypatch.delenv("CRDAGGER_PURE_PYTHON", raising=False)
+    assert native.active()
+    compiled = run()
+    monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
+    assert not native.active()
+    reference = run()
+    assert set(compiled.streams) == set(reference.streams)
+    for s, fields in compiled.streams.items():
+        for f, v in fields.items():
+            assert v.tobytes() == reference.streams[s][f].tobytes(), f"{s}/{f} differs"
+    return compiled
+
+
 @pytest.mark.parametrize(
     "task_name, mode, faults",
     [
@@ -272,15 +288,7 @@ def test_whole_episodes_are_bit_identical(task_name, mode, faults, monkeypatch):
         collect(get_task(task_name), cfg, on_episode=lambda i, rec: recs.append(rec))
         return recs[0]
 
-    monkeypatch.delenv("CRDAGGER_PURE_PYTHON", raising=False)
-    assert native.active()
-    compiled = run()
-    monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
-    assert not native.active()
-    reference = run()
-    for s, fields in compiled.streams.items():
-        for f, v in fields.items():
-            assert v.tobytes() == reference.streams[s][f].tobytes(), f"{s}/{f} differs"
+    compiled = _on_both(run, monkeypatch)
     if mode == "delta" and faults is None:
         assert compiled.streams["buttons"]["t"].size > 0  # the human did correct
 
@@ -302,13 +310,5 @@ def test_a_policy_stack_episode_is_bit_identical(monkeypatch):
             task, task.test_case(0), stack, seed=3, config=RuntimeConfig(duration_s=2.0)
         )
 
-    monkeypatch.delenv("CRDAGGER_PURE_PYTHON", raising=False)
-    assert native.active()
-    compiled = run()
-    monkeypatch.setenv("CRDAGGER_PURE_PYTHON", "1")
-    assert not native.active()
-    reference = run()
+    compiled = _on_both(run, monkeypatch)
     assert set(compiled.streams) >= {"residual", "base_commands"}
-    for s, fields in compiled.streams.items():
-        for f, v in fields.items():
-            assert v.tobytes() == reference.streams[s][f].tobytes(), f"{s}/{f} differs"
