@@ -19,7 +19,8 @@ jogging (take-over) keeps the authors' run/jog damping ratio (~0.4).
 Why compiled, and plain-float algebra in Python: this runs 500 times per simulated second inside
 every rollout. On 3-vectors and 3x3 matrices numpy's per-call overhead dominates, so the Python
 step (:func:`_step_python`, the reference and the fallback) works on floats and nested lists, and
-the compiled port of it (``crdagger._native``) takes about a tenth of its time (benchmarks/).
+the compiled port of it (``crdagger._native``) takes about a twentieth of its time
+(0.9 against 16 µs, benchmarks/bench_control.py).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Literal
 
 import numpy as np
 
+from crdagger import native
 from crdagger.control.so3 import log_so3
 
 Law = Literal["eq1", "eq2"]
@@ -156,8 +158,6 @@ class AdmittanceController:
     """
 
     def __init__(self, config: AdmittanceConfig | None = None):
-        from crdagger import native
-
         self.config = config or AdmittanceConfig()
         c = self.config
         self._step = native.pick("adm_step", _step_python)
