@@ -482,6 +482,15 @@ def _mtm(A, B):
     ]
 
 
+def _mm4(A, B):
+    """A @ B of 4x4 nested lists, each entry summed over k = 0..3 in order (the order of
+    numpy's portable dgemm, so the same bits as the numpy products these replaced there)."""
+    return [
+        [Ai[0] * B[0][j] + Ai[1] * B[1][j] + Ai[2] * B[2][j] + Ai[3] * B[3][j] for j in range(4)]
+        for Ai in A
+    ]
+
+
 def _log(R):
     """Rotation vector of a rotation given as nested lists (as :func:`log_so3`)."""
     vx, vy, vz = R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1]

@@ -9,6 +9,7 @@ import bisect
 import numpy as np
 
 from crdagger import geometry, native
+from crdagger.control.admittance import _mm, _mm4
 from crdagger.control.so3 import exp_so3, log_so3
 
 
@@ -114,28 +115,16 @@ def segment_pose_python(segment: np.ndarray, s: float, out: np.ndarray) -> None:
     ``out``; plain floats, each product summed in order, as the compiled port."""
     g = segment.tolist()
     R0, p0, p1, w = g[0:9], g[9:12], g[12:15], g[15:18]
-    E = exp_so3((s * w[0], s * w[1], s * w[2])).tolist()
+    R = _mm([R0[0:3], R0[3:6], R0[6:9]], exp_so3((s * w[0], s * w[1], s * w[2])).tolist())
     r = 1.0 - s
-    out[:3] = [
-        [
-            R0[3 * i] * E[0][0] + R0[3 * i + 1] * E[1][0] + R0[3 * i + 2] * E[2][0],
-            R0[3 * i] * E[0][1] + R0[3 * i + 1] * E[1][1] + R0[3 * i + 2] * E[2][1],
-            R0[3 * i] * E[0][2] + R0[3 * i + 1] * E[1][2] + R0[3 * i + 2] * E[2][2],
-            r * p0[i] + s * p1[i],
-        ]
-        for i in range(3)
-    ]
+    out[:3] = [[*R[i], r * p0[i] + s * p1[i]] for i in range(3)]
     out[3] = (0.0, 0.0, 0.0, 1.0)
 
 
 def compose_python(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
     """``out = A @ B`` of 4x4 transforms, each entry summed over k = 0..3 in order (the
     Python reference of the compiled ``compose``; numpy's portable dgemm sums in this order)."""
-    a, b = A.tolist(), B.tolist()
-    out[:] = [
-        [ai[0] * b[0][j] + ai[1] * b[1][j] + ai[2] * b[2][j] + ai[3] * b[3][j] for j in range(4)]
-        for ai in a
-    ]
+    out[:] = _mm4(A.tolist(), B.tolist())
 
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:

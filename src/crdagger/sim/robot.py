@@ -28,6 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from crdagger import geometry, native
+from crdagger.control.admittance import _mm, _mm4, _mtm
 from crdagger.control.so3 import exp_so3, log_so3
 from crdagger.sim.scene import SERVO_JOINTS
 
@@ -424,30 +425,6 @@ class SimRobot:
 # -- the Python references of the compiled kernels (crdagger._native) -------------------------
 # Plain floats where numpy would work on 3 to 36 values: the compiled port does the same
 # operations in the same order, so both give the same bits (tests/control/test_native.py).
-def _mm4(A, B):
-    """A @ B of 4x4 nested lists, each entry summed over k = 0..3 in order (the order of
-    numpy's portable dgemm, so the same bits as the numpy product this replaced there)."""
-    return [
-        [Ai[0] * B[0][j] + Ai[1] * B[1][j] + Ai[2] * B[2][j] + Ai[3] * B[3][j] for j in range(4)]
-        for Ai in A
-    ]
-
-
-def _mm3(A, B):
-    return [
-        [A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)]
-        for i in range(3)
-    ]
-
-
-def _mtm3(A, B):
-    """A^T B of the upper-left 3x3 blocks."""
-    return [
-        [A[0][i] * B[0][j] + A[1][i] * B[1][j] + A[2][i] * B[2][j] for j in range(3)]
-        for i in range(3)
-    ]
-
-
 def _angles(T, q_prev) -> list[float]:
     """Flange position and Ry·Rx·Rz angles of the flange pose ``T`` (nested lists), each angle
     unwrapped to the branch nearest ``q_prev``."""
@@ -477,8 +454,9 @@ def _servo_python(sv: np.ndarray, target: np.ndarray, ctrl: np.ndarray) -> None:
     g = np.asarray(target, dtype=float).tolist()
     for i in range(3):
         S[i][3] = S[i][3] + a * (g[i][3] - S[i][3])
-    w = log_so3(np.array(_mtm3(S, g))).tolist()
-    R = _mm3(S, exp_so3((a * w[0], a * w[1], a * w[2])).tolist())
+    S3 = [S[0][:3], S[1][:3], S[2][:3]]
+    w = log_so3(np.array(_mtm(S3, [g[0][:3], g[1][:3], g[2][:3]]))).tolist()
+    R = _mm(S3, exp_so3((a * w[0], a * w[1], a * w[2])).tolist())
     for i in range(3):
         S[i][:3] = R[i]
     F = s[SV_F : SV_F + 16]
