@@ -84,6 +84,26 @@ def test_base_quality_trains_a_base_per_level_and_a_residual_over_each(home):
     }
 
 
+def test_base_quality_base_per_seed_gives_each_seed_its_own_base(home):
+    res = run_ablation(
+        tiny(
+            "base-quality", base_demos=[1], episodes=1, whole_episode=0, seeds=2, base_per_seed=True
+        ),
+        get_tracker(no_track=True),
+    )
+    assert not res.failed, res.failed
+    out = json.loads((res.directory / "state.json").read_text())["outputs"]
+    assert "train-base-1" not in out
+    for s in (0, 1):
+        base = out[f"train-base-1-s{s}"]["model"]
+        assert read_checkpoint(base).raw["seed"] == s  # trained with its seed
+        assert _episodes(base) == [[0]]  # on the same demos
+        collected = EpisodeStore.open(out[f"collect-demos-1-s{s}"]["store"])
+        assert collected.meta(0).policy == f"train-base-1-s{s}"
+        residual = read_checkpoint(out[f"demos-1-s{s}"]["model"])
+        assert residual.raw["base_checkpoint"] == str(Path(base).resolve())
+
+
 def test_a_store_smaller_than_the_largest_budget_fails_that_arm_by_name(home):
     from crdagger import workspace
 

@@ -4,6 +4,8 @@ residual; the variant names follow the spec's levels."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 from test_ablate_plan import by_name, check_graph, ctx
 
@@ -108,6 +110,50 @@ def test_base_quality_subset_keeps_only_that_levels_base_and_a_named_demos_store
     named = plan_jobs(AblationConfig(study="base-quality", base_demos=[3]), ctx(demos="/s/d.zarr"))
     assert "collect-demos" not in by_name(named)
     assert by_name(named)["train-base-3"].params["data"] == ["/s/d.zarr"]
+
+
+def test_base_quality_base_per_seed_trains_each_seeds_own_base_with_that_seed(tmp_path):
+    cfg = AblationConfig(
+        study="base-quality", seeds=2, seed=3, base_demos=[3, 9], episodes=4, base_per_seed=True
+    )
+    jobs = plan_jobs(cfg, ctx(demos=None))
+    check_graph(jobs)
+    j = by_name(jobs)
+    bases = [x for x in jobs if x.kind == "train-base"]
+    assert sorted(x.name for x in bases) == [
+        "train-base-3-s3",
+        "train-base-3-s4",
+        "train-base-9-s3",
+        "train-base-9-s4",
+    ]
+    for s in (3, 4):
+        for d in (3, 9):
+            tb = j[f"train-base-{d}-s{s}"]
+            assert tb.seed == s and tb.params["max_episodes"] == d
+            assert tb.params["data"] == ["@collect-demos.store"]  # one demos store for all
+            base = f"@train-base-{d}-s{s}.model"  # every job of the seed uses its own base
+            assert j[f"base-demos-{d}-s{s}"].params["base"] == base
+            assert j[f"collect-demos-{d}-s{s}"].params["policy"] == base
+            assert j[f"demos-{d}-s{s}"].params["base"] == base
+            assert f"train-base-{d}-s{s}" in j[f"demos-{d}-s{s}"].deps
+    # the default stays one base per level, trained with the study's seed
+    shared = [
+        x
+        for x in plan_jobs(replace(cfg, base_per_seed=False), ctx(demos=None))
+        if x.kind == "train-base"
+    ]
+    assert [(x.name, x.seed) for x in shared] == [("train-base-3", 3), ("train-base-9", 3)]
+
+
+def test_base_per_seed_is_refused_outside_base_quality_and_typed_in_specs(tmp_path):
+    with pytest.raises(SpecError, match="base_per_seed applies to the base-quality study only"):
+        AblationConfig(study="correction-budget", base_per_seed=True)
+    p = tmp_path / "s.toml"
+    p.write_text('study = "base-quality"\n[train]\nbase_per_seed = "yes"\n')
+    with pytest.raises(SpecError, match=r"train\.base_per_seed must be a bool"):
+        load_spec(p)
+    p.write_text('study = "base-quality"\n[train]\nbase_per_seed = true\n')
+    assert load_spec(p).base_per_seed is True
 
 
 def test_levels_are_validated_in_specs(tmp_path):

@@ -40,6 +40,7 @@ TOML (``tomllib``), with the fields grouped into sections::
     kl_weight = 1.0
     strategy = "zero-label"        # default: the task's (zero-label for book-flip)
     lookahead_ms = 100             # labels' look-ahead Δt (eq. 3; default: estimated, "auto")
+    base_per_seed = true           # base-quality: each seed trains its own base per level
 
 Unknown keys, sections and wrongly typed values are refused with the key's name and the valid
 ones, before anything runs.
@@ -167,6 +168,10 @@ class AblationConfig:
         k episodes of one store (None: :data:`DEFAULT_BUDGETS`).
     base_demos: base-quality: the demos each base is trained on, the first k of one demos
         store (None: :data:`DEFAULT_BASE_DEMOS`).
+    base_per_seed: base-quality: train each level's base once per seed (with that seed), so
+        the repeats also vary the base's own training; False: one base per level, trained
+        with ``seed``, shared by every repeat (cheaper; a level's result then rests on one
+        network).
     residual_epochs, retrain_epochs, finetune_epochs: epochs per update method family (None:
         the task's measured sizes, :class:`~crdagger.sim.tasks.base.TrainingDefaults` —
         the residual's, the base's for retraining from scratch — and 30 for finetuning).
@@ -205,6 +210,7 @@ class AblationConfig:
     rounds: int = 3
     budgets: list[int] | None = None
     base_demos: list[int] | None = None
+    base_per_seed: bool = False
     residual_epochs: int | None = None
     retrain_epochs: int | None = None
     finetune_epochs: int = 30
@@ -262,6 +268,10 @@ class AblationConfig:
                 if not v or any(x < 1 for x in v) or sorted(set(v)) != list(v):
                     raise SpecError(f"{k} must be increasing numbers >= 1, got {v}")
                 setattr(self, k, [int(x) for x in v])
+        if self.base_per_seed and self.study != "base-quality":
+            raise SpecError(
+                f"base_per_seed applies to the base-quality study only, not {self.study!r}"
+            )
         if self.variants is not None:
             valid = study_variants(self.study, self.rounds, self.levels())
             bad = [v for v in self.variants if v not in valid]
@@ -322,6 +332,7 @@ SECTIONS: dict[str, dict[str, tuple[type, ...]]] = {
         "kl_weight": (int, float),
         "strategy": (str,),
         "lookahead_ms": (int, float),
+        "base_per_seed": (bool,),
     },
 }
 

@@ -553,13 +553,15 @@ def plan_correction_budget(cfg: AblationConfig, ctx: StudyContext, seeds: list[i
 
 
 def plan_base_quality(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
-    """Gain against base quality: one base per demo count d (``train-base-demos-<d>``, the
-    first d episodes of one demos store, the study base's architecture, the base's epochs:
+    """Gain against base quality: a base per demo count d (``train-base-<d>``, the first d
+    episodes of one demos store, the study base's architecture, the base's epochs:
     ``retrain_epochs``); per seed and base its own base arm (``base-demos-<d>``), a delta batch
     of ``episodes`` collected on it, and a compliant residual on that base trained on it
     (``demos-<d>``, matched with ``base-demos-<d>``). The demos: the spec's store, else the
-    largest count of expert demos collected once. One base per level (not per seed): the
-    repeats vary collection, residual training and evaluation."""
+    largest count of expert demos collected once. By default one base per level, trained with
+    the study's seed: the repeats vary collection, residual training and evaluation. With
+    ``base_per_seed`` each seed trains its own (``train-base-<d>-s<seed>``, with that seed), so
+    the repeats also vary the base's training and a level rests on as many networks as seeds."""
     levels = cfg.levels()
     n = _episodes(cfg)
     st = _strategy(cfg, ctx.task)
@@ -568,12 +570,17 @@ def plan_base_quality(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) 
     if demos is None:
         jobs.append(_collect_job("collect-demos", cfg.seed, "expert", max(levels), 0, cfg.seed + 1))
         demos, deps = "@collect-demos.store", ("collect-demos",)
-    for d in levels:
-        params = {"data": [demos], "max_episodes": d, "model": ctx.base_model}
-        jobs.append(Job(f"train-base-{d}", "train-base", "", cfg.seed, params, deps))
+
+    def base_job(d: int, s: int) -> str:
+        return f"train-base-{d}-s{s}" if cfg.base_per_seed else f"train-base-{d}"
+
+    for s in seeds if cfg.base_per_seed else [cfg.seed]:
+        for d in levels:
+            params = {"data": [demos], "max_episodes": d, "model": ctx.base_model}
+            jobs.append(Job(base_job(d, s), "train-base", "", s, params, deps))
     for s in seeds:
         for d in levels:
-            v, tb = base_quality_variant(d), f"train-base-{d}"
+            v, tb = base_quality_variant(d), base_job(d, s)
             base = f"@{tb}.model"
             arm = f"base-{v}"
             jobs.append(
