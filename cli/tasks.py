@@ -48,6 +48,8 @@ def list_cmd(
     ] = False,
 ) -> None:
     """Registered tasks with their description, stages and number of test cases."""
+    from dataclasses import asdict
+
     from crdagger.sim.tasks import TASKS
 
     rows = []
@@ -63,6 +65,8 @@ def list_cmd(
                 "episode_timeout_s": t.config.duration_s,
                 "why_position_only_fails": cls.why_position_only_fails,
                 "measured_speed": cls.measured_speed,
+                # what `crdagger train` and `crdagger pipeline` train with unless told otherwise
+                "training": asdict(cls.training),
             }
         )
     if json:

@@ -36,12 +36,22 @@ def train(
     out: Annotated[
         Path | None, typer.Option(help="Run/checkpoint directory (default: data/models/...).")
     ] = None,
-    epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 30,
+    epochs: Annotated[
+        int | None,
+        typer.Option(
+            help="Passes over the training samples (default: the task's recipe, `training` in `crdagger tasks list --json`: base / retrain its base epochs, residuals its residual epochs, finetunes 30)."
+        ),
+    ] = None,
     max_steps: Annotated[
         int | None, typer.Option(help="Stop after this many optimiser steps.")
     ] = None,
     batch_size: Annotated[int, typer.Option(help="Samples per optimiser step.")] = 128,
-    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 3e-4,
+    lr: Annotated[
+        float | None,
+        typer.Option(
+            help="Peak AdamW learning rate (default: base / retrain the task's base rate, else 3e-4)."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seeds weights, batch order and noise.")] = 0,
     val_fraction: Annotated[
         float, typer.Option(help="Share of episodes held out for validation.")
@@ -137,11 +147,16 @@ def train(
             # The directory given wins over the one recorded (the run may have been moved).
             request = replace(load_request(resume), out_dir=resume.resolve())
         else:
+            from crdagger.training.methods import default_fit_sizes
+            from crdagger.workspace import default_task
+
+            task = task or default_task()
+            task_epochs, task_lr = default_fit_sizes(task, method)
             fit_cfg = FitConfig(
-                epochs=epochs,
+                epochs=task_epochs if epochs is None else epochs,
                 max_steps=max_steps,
                 batch_size=batch_size,
-                lr=lr,
+                lr=task_lr if lr is None else lr,
                 seed=seed,
                 val_fraction=val_fraction,
                 num_threads=threads,
@@ -208,7 +223,7 @@ def train(
     console.print(
         styled("trained", "bold green", f" {result.method} for {result.task}: ")
         + f"{f.steps} steps "
-        f"({f.steps_per_s:.1f}/s), best val loss "
+        f"({f.steps_per_s:.1f}/s; {request.fit.epochs} epochs at lr {request.fit.lr:g}), best val loss "
         f"{'n/a' if f.best_val_loss is None else f'{f.best_val_loss:.4f}'} at step {f.best_step}; "
         f"{result.n_train_episodes}+{result.n_val_episodes} episodes, "
         f"{result.n_parameters:,} parameters ({result.n_trainable:,} trained)"

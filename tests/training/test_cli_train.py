@@ -181,3 +181,28 @@ def test_base_on_a_store_with_a_tool_pose_trains_the_relative_representation(hom
     moved[:, 0:3] += 0.1
     moved[:, 9:12] += 0.1  # the whole scene 10 cm away: the same plan, 10 cm away
     np.testing.assert_allclose(policy.act(moved, z)[:, :3, 3], plan[:, :3, 3] + 0.1, atol=1e-4)
+
+
+def test_epochs_and_lr_default_to_the_tasks_recipe(home, make_store):
+    from crdagger.sim.tasks import training_defaults
+    from crdagger.training.methods import default_fit_sizes
+
+    cable = training_defaults("cable-routing")
+    assert default_fit_sizes("cable-routing", "base") == (cable.base_epochs, cable.base_lr)
+    assert default_fit_sizes("cable-routing", "retrain") == (cable.base_epochs, cable.base_lr)
+    assert default_fit_sizes("cable-routing", "compliant-residual") == (cable.residual_epochs, 3e-4)
+    assert default_fit_sizes("cable-routing", "finetune-kl") == (30, 3e-4)
+    assert default_fit_sizes("belt-assembly", "base")[0] != cable.base_epochs  # per task
+    _stores(home, make_store)
+    # unregistered (a robot's own task, here the synthetic stores'): the generic sizes
+    base = _train("--method", "base", "--task", "synthetic")
+    fit = json.loads((home.joinpath(base["checkpoint"], "train_request.json")).read_text())["fit"]
+    assert (fit["epochs"], fit["lr"]) == (100, 1e-3)
+    given = _train("--method", "base", "--task", "synthetic", "--epochs", "3", "--lr", "5e-4")
+    fit = json.loads((home.joinpath(given["checkpoint"], "train_request.json")).read_text())["fit"]
+    assert (fit["epochs"], fit["lr"]) == (3, 5e-4)
+    r = runner.invoke(
+        app, ["train", "--method", "compliant-residual", "--task", "synthetic", *FAST]
+    )
+    assert r.exit_code == 0, r.output
+    assert "60 epochs at lr 0.0003" in _flat(r.output)

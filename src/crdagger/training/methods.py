@@ -58,6 +58,7 @@ __all__ = [
     "ResidualOptions",
     "TrainRequest",
     "TrainResult",
+    "default_fit_sizes",
     "get_method",
     "load_request",
     "register_method",
@@ -111,6 +112,30 @@ def get_method(name: str) -> Method:
         return METHODS[name]
     except KeyError:
         raise ValueError(f"unknown method {name!r}; methods: {', '.join(METHODS)}") from None
+
+
+FINETUNE_EPOCHS = 30
+"""Epochs of a finetune (the studies' ``finetune_epochs`` default)."""
+
+
+def default_fit_sizes(task: str, method: str) -> tuple[int, float]:
+    """``(epochs, peak lr)`` that ``method`` trains with on ``task`` unless told otherwise:
+    the task's measured recipe (:class:`~crdagger.sim.tasks.base.TrainingDefaults`, what the
+    pipeline and the studies use; a task not registered here: the generic sizes). From scratch (``base``, ``retrain``): the base's epochs at
+    the base's rate (docs/training.md: at the fit loop's 3e-4 the base was still falling
+    steeply when its schedule ended); residuals: the residual's epochs; finetunes: 30. Both at
+    the fit loop's rate."""
+    from crdagger.sim.tasks import TASKS
+    from crdagger.sim.tasks.base import TrainingDefaults
+    from crdagger.training.fit import FitConfig
+    from crdagger.training.request import RESIDUAL_METHODS
+
+    # A store's task need not be a simulated one (a robot's own): it keeps the generic sizes.
+    d = TASKS[task].training if task in TASKS else TrainingDefaults()
+    if method in ("base", "retrain"):
+        return d.base_epochs, d.base_lr
+    lr = FitConfig().lr
+    return (d.residual_epochs, lr) if method in RESIDUAL_METHODS else (FINETUNE_EPOCHS, lr)
 
 
 def resolve_request(

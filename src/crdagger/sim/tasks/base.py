@@ -184,7 +184,7 @@ class PerceptionNoise:
 @dataclass(frozen=True)
 class TrainingDefaults:
     """The sizes a task's policies are trained with unless a spec or a flag says otherwise
-    (``crdagger pipeline``): what was measured for the task on the reference machine (2 cores,
+    (``crdagger pipeline``, ``crdagger train``, the studies): what was measured for the task on the reference machine (2 cores,
     docs/training.md). A task without measurements of its own keeps these.
 
     Attributes:
