@@ -1,8 +1,10 @@
 """Does a compliant residual use its force input? (docs/training.md, session 3)
 
     python experiments/analysis/force_sensitivity.py data/ablations/update-method-<task>-<utc>
+    python experiments/analysis/force_sensitivity.py data/ablations/correction-budget-<...> '*-episodes-s*'
 
-For every ``compliant-residual-s*`` model of the study, on up to 4000 of its training samples
+For every ``compliant-residual-s*`` model of the study (or those matching the pattern given:
+correction-budget's compliant residuals are ``<k>-episodes-s<seed>``), on up to 4000 of its training samples
 (the study's labelled store, the model's own frozen base): how far its translation output moves
 when the force window is zeroed or shuffled across samples, beside the output and label sizes,
 split by whether the tool touches anything (last wrench sample over 1 N). Then its gain: how far
@@ -39,12 +41,12 @@ def _moved(y: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     return (y[..., TRANSLATION] - other[..., TRANSLATION]).norm(dim=-1).mean(-1)
 
 
-def main(study_dir: str) -> None:
+def main(study_dir: str, pattern: str = "compliant-residual-s*") -> None:
     study = Path(study_dir)
     (labels,) = sorted((study / "stores").glob("labels-*.zarr"))[:1]
     store = EpisodeStore.open(labels)
     samples: dict[str, tuple[torch.Tensor, ...]] = {}  # per base checkpoint: built once
-    for model_dir in sorted((study / "models").glob("compliant-residual-s*")):
+    for model_dir in sorted((study / "models").glob(pattern)):
         base_dir = read_checkpoint(model_dir).raw["base_checkpoint"]
         if base_dir not in samples:
             base = BasePolicy.load(base_dir, expect_task=store.task)
@@ -94,6 +96,6 @@ def main(study_dir: str) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    if len(sys.argv) not in (2, 3):
         sys.exit(__doc__)
-    main(sys.argv[1])
+    main(*sys.argv[1:])
