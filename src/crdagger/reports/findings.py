@@ -178,6 +178,7 @@ _S10_BS = "docs/training.md, session 10 (README-size book base, 3 seeds), not re
 _S10_BOOK = (
     "docs/training.md, session 10 (README-size book bases on 40 / 50 demos), not regenerated"
 )
+_S12 = "docs/training.md, session 12 (the cable's 200-demo base, 100 deployment-case corrections), not regenerated"
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -324,6 +325,17 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             (0.37, 0.63),
             note="100 episodes vs base; 80% of the largest gain already at 20 episodes "
             "(10: +35 [+23, +47])",
+        ),
+        "cable-routing": Recorded(
+            (0, 60),
+            (5, 60),
+            3,
+            _S12,
+            -0.083,
+            (-0.167, -0.017),
+            note="100 episodes vs base; every budget from 10 to 100 episodes 0/60 (-8 [-17, -2]): "
+            "the controller held 280 of their 300 episodes, session 9's force loop at every budget "
+            "(12-24 mm/N to a 1 N step against training forces that spread 0.06 N)",
         ),
     },
     "base-quality": {
