@@ -121,10 +121,10 @@ FINETUNE_EPOCHS = 30
 def default_fit_sizes(task: str, method: str) -> tuple[int, float]:
     """``(epochs, peak lr)`` that ``method`` trains with on ``task`` unless told otherwise:
     the task's measured recipe (:class:`~crdagger.sim.tasks.base.TrainingDefaults`, what the
-    pipeline and the studies use; a task not registered here: the generic sizes). From scratch (``base``, ``retrain``): the base's epochs at
-    the base's rate (docs/training.md: at the fit loop's 3e-4 the base was still falling
-    steeply when its schedule ended); residuals: the residual's epochs; finetunes: 30. Both at
-    the fit loop's rate."""
+    pipeline and the studies use; a task not registered here: the generic sizes). From
+    scratch (``base``, ``retrain``): the base's epochs at the base's rate (docs/training.md:
+    at the fit loop's 3e-4 the base was still falling steeply when its schedule ended);
+    residuals: the residual's epochs; finetunes: 30. Both at the fit loop's rate."""
     from crdagger.sim.tasks import TASKS
     from crdagger.sim.tasks.base import TrainingDefaults
     from crdagger.training.fit import FitConfig
