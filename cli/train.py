@@ -229,6 +229,8 @@ def train(
         f"{result.n_parameters:,} parameters ({result.n_trainable:,} trained)"
     )
     console.print(f"checkpoint: {result.out_dir}  (loss curves: loss.csv, loss.png)")
+    for w in result.warnings:
+        console.print(styled("warning:", "bold yellow", f" {w}"))
 
 
 def _with_image_shape(request):

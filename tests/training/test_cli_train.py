@@ -206,3 +206,31 @@ def test_epochs_and_lr_default_to_the_tasks_recipe(home, make_store):
     )
     assert r.exit_code == 0, r.output
     assert "60 epochs at lr 0.0003" in _flat(r.output)
+
+
+def test_force_input_without_spread_is_warned_about():
+    from crdagger.policies.residual import WRENCH_STD_FLOOR
+    from crdagger.training.residual import force_input_warnings
+
+    assert force_input_warnings(None) == []  # no force input
+    assert force_input_warnings([0.5, 0.02, 0.02, 0.0, 0.0, 0.0]) == []  # one axis is loaded
+    (w,) = force_input_warnings([0.058, 0.058, 0.063, 0.01, 0.01, 0.01])  # the cable's
+    assert "0.058, 0.058, 0.063 N" in w and f"{WRENCH_STD_FLOOR} N floor" in w
+
+
+def test_train_prints_the_force_warning_for_a_compliant_residual_only(home, make_store):
+    _stores(home, make_store)
+    _train("--method", "base", "--task", "synthetic")
+    warned = {}
+    for method in ("compliant-residual", "residual"):
+        out = _train("--method", method, "--task", "synthetic")
+        warned[method] = out["warnings"]
+        spread = read_checkpoint(out["checkpoint"]).raw["wrench_train_std"]
+        assert (spread is None) == (method == "residual")  # recorded for a force input only
+    # the synthetic corrections never touch anything: every force axis spreads 0 N
+    assert len(warned["compliant-residual"]) == 1 and "floor" in warned["compliant-residual"][0]
+    assert warned["residual"] == []
+    r = runner.invoke(
+        app, ["train", "--method", "compliant-residual", "--task", "synthetic", *FAST]
+    )
+    assert r.exit_code == 0 and "warning: the contact force" in _flat(r.output)

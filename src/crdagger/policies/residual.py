@@ -225,6 +225,12 @@ class _FlowHead(nn.Module):
         return self.out(self.blocks(h))
 
 
+WRENCH_STD_FLOOR = 0.1
+"""[N], [N·m]: the smallest wrench spread the force input is normalised by (below it, sensor
+resolution). A residual whose training forces spread less than this has little to learn from
+them and may react steeply to forces beyond them (the cable, docs/training.md session 9)."""
+
+
 class CompliantResidualPolicy(nn.Module):
     """See the module docstring for inputs and outputs."""
 
@@ -262,8 +268,8 @@ class CompliantResidualPolicy(nn.Module):
         self.action_mean.copy_(a.mean(0))
         floor = torch.full((self.config.action_dim,), 1e-3)
         if self.config.use_force:
-            floor[9:] = 0.1  # [N], [N·m]: below sensor resolution
-            self.wrench_std.copy_(wrench.reshape(-1, 6).std(0).clamp_min(0.1))
+            floor[9:] = WRENCH_STD_FLOOR
+            self.wrench_std.copy_(wrench.reshape(-1, 6).std(0).clamp_min(WRENCH_STD_FLOOR))
         self.action_std.copy_(torch.maximum(a.std(0), floor))
 
     def _features(self, embedding, poses, wrench):

@@ -228,6 +228,9 @@ class TrainResult:
     n_parameters: int
     n_trainable: int
     data: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    """What the user should know about the trained policy (e.g. a force input with nothing
+    to learn from); printed by ``crdagger train`` and kept in its ``--json``."""
 
     def to_json(self) -> dict[str, Any]:
         fit = self.fit.to_json()
@@ -244,4 +247,5 @@ class TrainResult:
             "n_trainable": self.n_trainable,
             "fit": fit,
             "data": [{k: v for k, v in d.items() if k != "episodes"} for d in self.data],
+            "warnings": list(self.warnings),
         }

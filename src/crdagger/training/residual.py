@@ -39,7 +39,12 @@ from crdagger.policies.checkpoint import (
     read_checkpoint,
     save_policy,
 )
-from crdagger.policies.residual import CompliantResidualPolicy, ResidualConfig, ResidualGeometry
+from crdagger.policies.residual import (
+    WRENCH_STD_FLOOR,
+    CompliantResidualPolicy,
+    ResidualConfig,
+    ResidualGeometry,
+)
 from crdagger.policies.residual_runner import ResidualTiming
 from crdagger.training.datasets import split_episodes
 from crdagger.training.fit import FitConfig, FitResult, TensorBatches, fit
@@ -186,6 +191,10 @@ def train_residual(
                     "nan_masked": data.n_nan_masked,
                 },
                 "n_episodes": {"train": len(train_eps), "val": len(val_eps)},
+                # the spread the force input was trained on, for run_residual_method's warning
+                "wrench_train_std": train.wrench.reshape(-1, 6).std(0).tolist()
+                if use_force
+                else None,
             },
         )
 
@@ -325,6 +334,24 @@ def _existing_lookahead(paths) -> float | None:
     return None
 
 
+def force_input_warnings(train_std: list[float] | None) -> list[str]:
+    """A warning when every contact-force axis the residual was trained on spreads less than
+    the normaliser's floor (:data:`~crdagger.policies.residual.WRENCH_STD_FLOOR`): the input
+    then carries almost nothing to learn, and on the cable such residuals reacted to a newton
+    their own motion made with 12-24 mm, an unstable loop the controller held (docs/training.md,
+    sessions 9 and 12). None for a residual without force input."""
+    if not train_std or max(train_std[:3]) >= WRENCH_STD_FLOOR:
+        return []
+    spread = ", ".join(f"{v:.3f}" for v in train_std[:3])
+    return [
+        f"the contact force this residual was trained on spreads only {spread} N (x, y, z std), "
+        f"below the force input's {WRENCH_STD_FLOOR} N floor: the input has little to learn "
+        "from, and the network may react steeply to larger forces in deployment (on the cable "
+        "this closed an unstable loop: docs/training.md, session 9). Check it with "
+        "experiments/analysis/force_sensitivity.py, or compare against --method residual."
+    ]
+
+
 def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) -> TrainResult:
     """The registry's ``run`` for ``compliant-residual`` and ``residual`` (see methods.py)."""
     o = request.residual_options
@@ -364,6 +391,7 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
     n, ne = info.raw.get("n_samples", {}), info.raw.get("n_episodes", {})
     model = CompliantResidualPolicy(ResidualConfig.from_json(info.model_config))
     return TrainResult(
+        warnings=force_input_warnings(info.raw.get("wrench_train_std")),
         method=request.method,
         task=request.task,
         out_dir=request.out_dir,
