@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 
 import numpy as np
 import pytest
@@ -234,3 +235,10 @@ def test_train_prints_the_force_warning_for_a_compliant_residual_only(home, make
         app, ["train", "--method", "compliant-residual", "--task", "synthetic", *FAST]
     )
     assert r.exit_code == 0 and "warning: the contact force" in _flat(r.output)
+    con = sqlite3.connect(home / "data" / "mlflow.db")  # the runs' tag, where people search
+    try:
+        key = ("crdagger.train.warning",)
+        tags = [v for (v,) in con.execute("select value from tags where key = ?", key)]
+    finally:
+        con.close()
+    assert len(tags) == 2 and all("floor" in t for t in tags)  # the two compliant residuals
