@@ -339,7 +339,7 @@ def force_input_warnings(train_std: list[float] | None) -> list[str]:
     the normaliser's floor (:data:`~crdagger.policies.residual.WRENCH_STD_FLOOR`): the input
     then carries almost nothing to learn, and on the cable such residuals reacted to a newton
     their own motion made with 12-24 mm, an unstable loop the controller held (docs/training.md,
-    sessions 9 and 12). None for a residual without force input."""
+    sessions 9 and 12). None for a residual without force input (``train_std`` None)."""
     if not train_std or max(train_std[:3]) >= WRENCH_STD_FLOOR:
         return []
     spread = ", ".join(f"{v:.3f}" for v in train_std[:3])
@@ -391,7 +391,6 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
     n, ne = info.raw.get("n_samples", {}), info.raw.get("n_episodes", {})
     model = CompliantResidualPolicy(ResidualConfig.from_json(info.model_config))
     return TrainResult(
-        warnings=force_input_warnings(info.raw.get("wrench_train_std")),
         method=request.method,
         task=request.task,
         out_dir=request.out_dir,
@@ -403,4 +402,5 @@ def run_residual_method(request: TrainRequest, callbacks, resume: bool = False) 
         n_parameters=sum(p.numel() for p in model.parameters()),
         n_trainable=sum(p.numel() for p in model.parameters()),
         data=info.data,
+        warnings=force_input_warnings(info.raw.get("wrench_train_std")),
     )
