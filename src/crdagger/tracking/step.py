@@ -248,7 +248,7 @@ def log_train(run: RunHandle, result: Any) -> None:
         "n_train_samples": result.n_train_samples,
     }
     log_metrics(run, "train", values)
-    if getattr(result, "warnings", None):  # searchable: tags."crdagger.train.warning" != ''
+    if result.warnings:  # searchable: tags."crdagger.train.warning" != ''
         run.set_tags({"crdagger.train.warning": " | ".join(result.warnings)})
     out = Path(result.out_dir)
     run.log_output("model", out)
