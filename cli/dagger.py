@@ -54,7 +54,10 @@ def dagger(
         str | None, typer.Option(help="uniform | around-onset | post-onset (default: post-onset).")
     ] = None,
     head: Annotated[str | None, typer.Option(help="mlp | gaussian | flow (default: mlp).")] = None,
-    epochs: Annotated[int, typer.Option(help="Residual epochs per round.")] = 30,
+    epochs: Annotated[
+        int | None,
+        typer.Option(help="Residual epochs per round (default: the task's residual recipe)."),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
     no_track: Annotated[bool, typer.Option("--no-track", help="Do not log to MLflow.")] = False,
     json: Annotated[
@@ -70,7 +73,7 @@ def dagger(
     from crdagger.studies.dagger import DaggerConfig, run_dagger
     from crdagger.tracking import get_tracker
     from crdagger.tracking.step import open_parent
-    from crdagger.training.fit import FitConfig
+    from crdagger.training.methods import default_fit
 
     task = task or workspace.default_task()
     try:
@@ -86,7 +89,7 @@ def dagger(
             cumulative=cumulative,
             finetune=finetune,
             options=residual_options(sampler=sampler, head=head),
-            fit=FitConfig(epochs=epochs, seed=seed),
+            fit=default_fit(task, method, epochs=epochs, seed=seed),
             seed=seed,
         )
     except KeyError as e:

@@ -129,7 +129,6 @@ def train(
 ) -> None:
     """Train a policy: progress bar with loss, keep-best checkpoint, loss curves, resumable."""
     from crdagger.policies.checkpoint import CheckpointError
-    from crdagger.training.fit import FitConfig
     from crdagger.training.methods import (
         MethodNotImplementedError,
         load_request,
@@ -147,16 +146,17 @@ def train(
             # The directory given wins over the one recorded (the run may have been moved).
             request = replace(load_request(resume), out_dir=resume.resolve())
         else:
-            from crdagger.training.methods import default_fit_sizes
+            from crdagger.training.methods import default_fit
             from crdagger.workspace import default_task
 
             task = task or default_task()
-            task_epochs, task_lr = default_fit_sizes(task, method)
-            fit_cfg = FitConfig(
-                epochs=task_epochs if epochs is None else epochs,
+            fit_cfg = default_fit(
+                task,
+                method,
+                epochs=epochs,
                 max_steps=max_steps,
                 batch_size=batch_size,
-                lr=task_lr if lr is None else lr,
+                lr=lr,
                 seed=seed,
                 val_fraction=val_fraction,
                 num_threads=threads,

@@ -274,12 +274,42 @@ def test_retrain_trains_from_scratch_at_the_base_learning_rate():
     from crdagger.training.fit import FitConfig
 
     cfg = AblationConfig(
-        study="update-method", task="book-flip", retrain_epochs=7, finetune_epochs=3
+        study="update-method",
+        task="book-flip",
+        retrain_epochs=7,
+        finetune_epochs=3,
+        residual_epochs=5,
     )
     retrain, finetune = _fit(cfg, "retrain", 2), _fit(cfg, "finetune", 2)
     base_lr = PipelineConfig(task="book-flip").base_lr  # the task's measured base lr, 1e-3
     assert (retrain.lr, retrain.epochs, retrain.seed) == (base_lr, 7, 2) and base_lr == 1e-3
     assert (finetune.lr, finetune.epochs) == (FitConfig.lr, 3)  # small steps from the base
+    residual = _fit(cfg, "compliant-residual", 2)
+    assert (residual.epochs, residual.warmup_steps, residual.ema) == (5, 50, False)
+
+
+def test_a_study_trains_each_method_with_the_one_recipe():
+    """The studies' fit configs are :func:`default_fit`'s at the study's sizes, so a residual
+    from ``crdagger train``, ``crdagger dagger`` or the pipeline is trained as in a study."""
+    from crdagger.studies.ablate.jobs import _fit
+    from crdagger.training.methods import default_fit
+
+    cfg = AblationConfig(
+        study="update-method",
+        task="gear-insert",
+        batch_size=64,
+        residual_epochs=5,
+        retrain_epochs=7,
+    )
+    for method, epochs in (
+        ("compliant-residual", 5),
+        ("residual", 5),
+        ("retrain", 7),
+        ("base", 7),  # the force base, from scratch
+        ("finetune-kl", cfg.finetune_epochs),
+    ):
+        want = default_fit("gear-insert", method, epochs=epochs, seed=1, batch_size=64)
+        assert _fit(cfg, method, 1) == want, method
 
 
 def test_cli_names_a_spec_file_that_is_not_utf8(tmp_path):

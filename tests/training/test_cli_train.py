@@ -186,14 +186,23 @@ def test_base_on_a_store_with_a_tool_pose_trains_the_relative_representation(hom
 
 def test_epochs_and_lr_default_to_the_tasks_recipe(home, make_store):
     from crdagger.sim.tasks import training_defaults
-    from crdagger.training.methods import default_fit_sizes
+    from crdagger.training.methods import default_fit
 
     cable = training_defaults("cable-routing")
-    assert default_fit_sizes("cable-routing", "base") == (cable.base_epochs, cable.base_lr)
-    assert default_fit_sizes("cable-routing", "retrain") == (cable.base_epochs, cable.base_lr)
-    assert default_fit_sizes("cable-routing", "compliant-residual") == (cable.residual_epochs, 3e-4)
-    assert default_fit_sizes("cable-routing", "finetune-kl") == (30, 3e-4)
-    assert default_fit_sizes("belt-assembly", "base")[0] != cable.base_epochs  # per task
+
+    def sizes(method):
+        f = default_fit("cable-routing", method)
+        return f.epochs, f.lr, f.warmup_steps, f.ema
+
+    assert sizes("base") == (cable.base_epochs, cable.base_lr, 100, True)
+    assert sizes("retrain") == (cable.base_epochs, cable.base_lr, 100, True)
+    assert sizes("compliant-residual") == (cable.residual_epochs, 3e-4, 50, False)
+    assert sizes("residual") == (cable.residual_epochs, 3e-4, 50, False)
+    assert sizes("finetune-kl") == (30, 3e-4, 100, True)
+    assert default_fit("belt-assembly", "base").epochs != cable.base_epochs  # per task
+    # what is given wins, None keeps the recipe's
+    f = default_fit("cable-routing", "compliant-residual", epochs=3, lr=None, seed=7)
+    assert (f.epochs, f.lr, f.seed, f.ema) == (3, 3e-4, 7, False)
     _stores(home, make_store)
     # unregistered (a robot's own task, here the synthetic stores'): the generic sizes
     base = _train("--method", "base", "--task", "synthetic")
@@ -207,6 +216,10 @@ def test_epochs_and_lr_default_to_the_tasks_recipe(home, make_store):
     )
     assert r.exit_code == 0, r.output
     assert "60 epochs at lr 0.0003" in _flat(r.output)
+    residual = home / "data" / "models" / "synthetic"
+    (req,) = [p for p in residual.glob("compliant-residual-*/train_request.json")]
+    fit = json.loads(req.read_text())["fit"]
+    assert (fit["warmup_steps"], fit["ema"]) == (50, False)  # the residual's one recipe
 
 
 def test_force_input_without_spread_is_warned_about():

@@ -34,6 +34,7 @@ from crdagger.tracking.step import (
 )
 from crdagger.training.fit import FitConfig
 from crdagger.training.request import ResidualOptions
+from crdagger.training.residual import RESIDUAL_FIT
 
 
 @dataclass
@@ -55,7 +56,7 @@ class DaggerConfig:
     scratch (round 0 always from scratch). The fit config is each round's, as given."""
     options: ResidualOptions | dict | None = None
     """Residual options (``None``: the defaults; a dict of their flat keys is validated)."""
-    fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30))
+    fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=30, **RESIDUAL_FIT))
     seed: int = 0
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     """Loop settings of the collection (control law, servo model, episode length)."""

@@ -203,8 +203,7 @@ def run_pipeline(
         read_stores,
         wrote_store,
     )
-    from crdagger.training.fit import FitConfig
-    from crdagger.training.methods import TrainRequest, train
+    from crdagger.training.methods import TrainRequest, default_fit, train
 
     task = get_task(cfg.task)
     out = state.outputs
@@ -268,7 +267,9 @@ def run_pipeline(
                     task=task.name,
                     data=(d,),
                     out_dir=o,
-                    fit=FitConfig(
+                    fit=default_fit(
+                        task.name,
+                        "base",
                         epochs=cfg.base_epochs,
                         lr=cfg.base_lr,
                         seed=cfg.seed,
@@ -334,8 +335,12 @@ def run_pipeline(
                     data=(d,),
                     out_dir=o,
                     base=b,
-                    fit=FitConfig(
-                        epochs=cfg.residual_epochs, seed=cfg.seed, num_threads=cfg.fit_threads
+                    fit=default_fit(
+                        task.name,
+                        "compliant-residual",
+                        epochs=cfg.residual_epochs,
+                        seed=cfg.seed,
+                        num_threads=cfg.fit_threads,
                     ),
                 ),
                 [FitMetrics(run)],

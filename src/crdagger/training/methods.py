@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from crdagger import workspace
-from crdagger.training.fit import FitCallback
+from crdagger.training.fit import FitCallback, FitConfig
 from crdagger.training.request import ResidualOptions, TrainRequest, TrainResult
 from crdagger.training.residual import run_residual_method
 
@@ -58,7 +58,7 @@ __all__ = [
     "ResidualOptions",
     "TrainRequest",
     "TrainResult",
-    "default_fit_sizes",
+    "default_fit",
     "get_method",
     "load_request",
     "register_method",
@@ -118,24 +118,29 @@ FINETUNE_EPOCHS = 30
 """Epochs of a finetune (the studies' ``finetune_epochs`` default)."""
 
 
-def default_fit_sizes(task: str, method: str) -> tuple[int, float]:
-    """``(epochs, peak lr)`` that ``method`` trains with on ``task`` unless told otherwise:
-    the task's measured recipe (:class:`~crdagger.sim.tasks.base.TrainingDefaults`, what the
-    pipeline and the studies use; a task not registered here: the generic sizes). From
-    scratch (``base``, ``retrain``): the base's epochs at the base's rate (docs/training.md:
-    at the fit loop's 3e-4 the base was still falling steeply when its schedule ended);
-    residuals: the residual's epochs; finetunes: 30. Both at the fit loop's rate."""
+def default_fit(task: str, method: str, **overrides: Any) -> FitConfig:
+    """The :class:`FitConfig` ``method`` trains with on ``task``: the one recipe that
+    ``crdagger train``, ``crdagger dagger``, the pipeline and the studies share. Epochs and
+    peak lr come from the task's measured recipe (:class:`~crdagger.sim.tasks.base.
+    TrainingDefaults`; a task not registered here, e.g. a robot's own: the generic sizes).
+    From scratch (``base``, ``retrain``): the base's epochs at the base's rate
+    (docs/training.md: at the fit loop's 3e-4 the base was still falling steeply when its
+    schedule ended); residuals: the residual's epochs and :data:`~crdagger.training.residual.
+    RESIDUAL_FIT`; finetunes: :data:`FINETUNE_EPOCHS`; both at the fit loop's rate.
+    ``overrides`` (FitConfig fields) win where not None."""
     from crdagger.sim.tasks import TASKS
     from crdagger.sim.tasks.base import TrainingDefaults
-    from crdagger.training.fit import FitConfig
     from crdagger.training.request import RESIDUAL_METHODS
+    from crdagger.training.residual import RESIDUAL_FIT
 
-    # A store's task need not be a simulated one (a robot's own): it keeps the generic sizes.
     d = TASKS[task].training if task in TASKS else TrainingDefaults()
     if method in ("base", "retrain"):
-        return d.base_epochs, d.base_lr
-    lr = FitConfig().lr
-    return (d.residual_epochs, lr) if method in RESIDUAL_METHODS else (FINETUNE_EPOCHS, lr)
+        recipe: dict[str, Any] = {"epochs": d.base_epochs, "lr": d.base_lr}
+    elif method in RESIDUAL_METHODS:
+        recipe = {"epochs": d.residual_epochs, **RESIDUAL_FIT}
+    else:
+        recipe = {"epochs": FINETUNE_EPOCHS}
+    return FitConfig(**{**recipe, **{k: v for k, v in overrides.items() if v is not None}})
 
 
 def resolve_request(

@@ -62,6 +62,7 @@ from crdagger.training.residual_data import (
 
 __all__ = [
     "DEFAULT_STRATEGY",
+    "RESIDUAL_FIT",
     "RESIDUAL_METHODS",
     "ResidualTrainConfig",
     "ensure_labels",
@@ -71,11 +72,17 @@ __all__ = [
 ]
 
 
+RESIDUAL_FIT = {"warmup_steps": 50, "ema": False}
+"""How a residual's fit differs from the fit loop's defaults, wherever it is trained: a short
+warm-up and no weight average. Its runs are short (a few hundred to a few thousand steps) on a
+frozen base, and every study measured so far trained it this way."""
+
+
 @dataclass
 class ResidualTrainConfig:
     method: str = "compliant-residual"
     options: ResidualOptions = field(default_factory=ResidualOptions)
-    fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=60, warmup_steps=50, ema=False))
+    fit: FitConfig = field(default_factory=lambda: FitConfig(epochs=60, **RESIDUAL_FIT))
     geometry: ResidualGeometry = field(default_factory=ResidualGeometry)
     """The sample geometry (stored in the checkpoint; the runtime reads it from there)."""
     max_episodes: int | None = None

@@ -62,20 +62,24 @@ base on the demos): no base under them, the base's learning rate and ``retrain_e
 
 
 def _fit(cfg: AblationConfig, method: str, seed: int):
-    from crdagger.sim.tasks import training_defaults
-    from crdagger.training.fit import FitConfig
+    """The method's one recipe (:func:`~crdagger.training.methods.default_fit`) at the
+    study's sizes."""
+    from crdagger.training.methods import default_fit
 
-    kw: dict[str, Any] = {"seed": seed}
-    if cfg.batch_size is not None:
-        kw["batch_size"] = cfg.batch_size
-    if cfg.max_steps is not None:
-        kw["max_steps"] = cfg.max_steps
-    if method in RESIDUAL_METHODS:  # the residual's own defaults (ResidualTrainConfig)
-        return FitConfig(epochs=cfg.residual_epochs, warmup_steps=50, ema=False, **kw)
-    if method in FROM_SCRATCH:  # at the base's learning rate (docs/training.md)
-        lr = training_defaults(cfg.task).base_lr
-        return FitConfig(epochs=cfg.retrain_epochs, lr=lr, **kw)
-    return FitConfig(epochs=cfg.finetune_epochs, **kw)
+    if method in RESIDUAL_METHODS:
+        epochs = cfg.residual_epochs
+    elif method in FROM_SCRATCH:  # at the base's learning rate (docs/training.md)
+        epochs = cfg.retrain_epochs
+    else:
+        epochs = cfg.finetune_epochs
+    return default_fit(
+        cfg.task,
+        "retrain" if method in FROM_SCRATCH else method,
+        epochs=epochs,
+        seed=seed,
+        batch_size=cfg.batch_size,
+        max_steps=cfg.max_steps,
+    )
 
 
 def _fresh(path: Path) -> Path:
