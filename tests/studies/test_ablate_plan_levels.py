@@ -168,3 +168,20 @@ def test_levels_are_validated_in_specs(tmp_path):
     assert load_spec(p).variants == ["7-episodes"]
     with pytest.raises(SpecError, match=r"unknown variant.*'7-episodes'.*valid: 10-episodes"):
         AblationConfig(study="correction-budget", variants=["7-episodes"])
+
+
+def test_base_quality_needs_no_base_in_the_workspace(tmp_path, monkeypatch):
+    """It trains every base it measures: without one to copy the architecture of, they get the
+    default one; the other studies still say which step to run first."""
+    from crdagger import workspace
+    from crdagger.studies.ablate import resolve_context
+
+    monkeypatch.setenv("CRDAGGER_HOME", str(tmp_path))  # an empty workspace
+    cfg = AblationConfig(study="base-quality", task="cable-routing", base_demos=[2, 4])
+    c = resolve_context(cfg, tmp_path / "study")
+    assert (c.base, c.base_model, c.demos) == (None, {}, None)  # the study collects its demos
+    jobs = by_name(plan_jobs(cfg, c))
+    assert [jobs[f"train-base-{d}"].params["model"] for d in (2, 4)] == [{}, {}]
+    check_graph(list(jobs.values()))
+    with pytest.raises(workspace.MissingStepError, match="crdagger train --method base"):
+        resolve_context(replace(cfg, study="correction-budget", base_demos=None), tmp_path / "s")

@@ -75,7 +75,8 @@ class StudyContext:
 
     task: str
     directory: str
-    base: str
+    base: str | None
+    """None only for a base-quality study in a workspace without a base (it trains its own)."""
     demos: str | None = None
     corrections: str | None = None
     """The shared corrections store (None: collected by a ``collect-shared`` job)."""
@@ -782,7 +783,13 @@ def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
             raise workspace.MissingStepError(f"{what} {path} does not exist{hint}")
         return str(path)
 
-    base = existing(cfg.base, "base checkpoint", lambda: _latest_base(task, cfg.obs))
+    own_bases = cfg.study == "base-quality" and cfg.base is None and cfg.obs == "lowdim"
+    if own_bases and not workspace.complete_models(task, "base"):
+        # base-quality trains every base it measures; with none in the workspace to copy the
+        # architecture of, they have the default one (what `crdagger train --method base` builds)
+        base: str | None = None
+    else:
+        base = existing(cfg.base, "base checkpoint", lambda: _latest_base(task, cfg.obs))
     needs_demos, needs_corr = _needs(cfg)
     demos = (
         existing(cfg.demos, "demos store", lambda: workspace.latest_store(task, "demos"))
@@ -799,10 +806,11 @@ def resolve_context(cfg: AblationConfig, directory: Path) -> StudyContext:
         else None
     )
     try:
-        base_config = read_checkpoint(base).model_config
+        base_config = {} if base is None else read_checkpoint(base).model_config
     except CheckpointError as e:
         raise SpecError(f"the study base: {e}") from None
-    _check_obs(cfg, task, base, base_config.get("image_shape"), [demos, corr])
+    if base is not None:
+        _check_obs(cfg, task, base, base_config.get("image_shape"), [demos, corr])
     model: dict[str, Any] = {}
     if needs_demos or cfg.study == "base-quality":  # a new network: the base's architecture
         model = {k: v for k, v in base_config.items() if k != "obs_dim"}
