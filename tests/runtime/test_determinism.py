@@ -66,7 +66,8 @@ RUNS = {
 # books' covers (issue 15). Those digests held on the earlier machines only (most likely AVX-512). Recomputed on
 # 7bb50d3 in PORTABLE_ARITHMETIC (session 10: on an AVX2 machine the same code gave other
 # digests), so the same bits on any x86-64 CPU; 7bb50d3 had kept every digest of 8d4a77a where
-# nothing was meant to change.
+# nothing was meant to change. The stack's digests changed in session 13, when its residual
+# got the force window training cuts (tests/runtime/test_stack.py): the other runs kept theirs.
 EXPECTED: dict[str, list[dict[str, str]]] = {
     "gear-insert/expert": [
         {
@@ -129,12 +130,12 @@ EXPECTED: dict[str, list[dict[str, str]]] = {
     ],
     "gear-insert/stack": [
         {
-            "base_commands": "b6105df6296e4e7b",
+            "base_commands": "9cdec439a62369a8",
             "buttons": "bcd43db257bff39a",
             "human_wrench": "8afe42c6ddd11f70",
-            "obs": "b8976958dfc1b4f8",
-            "residual": "a2d148e10cff9169",
-            "robot": "e79e904ce14baa8d",
+            "obs": "a0caeb2bba5a76d0",
+            "residual": "3f14e68e6451760b",
+            "robot": "39eb23dbaa85dc89",
             "meta": "05b61acfe92a177e",
         }
     ],

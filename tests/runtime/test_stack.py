@@ -88,3 +88,42 @@ def test_nan_force_samples_are_held_not_propagated():
     w[10:12] = np.nan
     D, F = r.predict(np.zeros(4), np.tile([0, 0, 0, 1, 0, 0, 0, 1, 0.0], (3, 1)), w)
     assert np.all(np.isfinite(D)) and np.all(np.isfinite(F))
+
+
+def test_the_residual_sees_the_force_window_training_cuts(setup):
+    """At every query the stack hands the residual the contact wrenches that the dataset
+    builder cuts from the recorded episode at that row (training.residual_data): the same
+    rows, spaced, aligned and padded alike. Until session 13 the stack strided its already
+    strided ring again, so a deployed residual saw 1 s at 32 ms spacing instead of the
+    256 ms at 8 ms it was trained on."""
+    from crdagger.human.corrector import SimulatedHuman
+    from crdagger.human.cues import cue_for
+    from crdagger.training.residual_data import force_window_rows
+
+    task, case, base = setup
+    residual = _zero_residual(16)
+    seen = []
+    predict = residual.predict_episodes
+
+    def spy(runners, inputs):
+        seen.extend(np.array(w, dtype=np.float32) for _, _, w in inputs)
+        return predict(runners, inputs)
+
+    # the stack calls it through the runner's type (one batched call per shared model)
+    residual.__class__ = type("Spy", (type(residual),), {"predict_episodes": staticmethod(spy)})
+    cue = cue_for(task)  # someone on the handle: the contact wrench is wrist minus handle
+    rec = run_episode(
+        task,
+        case,
+        PolicyStack(base, residual, seed=2),
+        seed=2,
+        human=SimulatedHuman(cue, cue.human, mode="delta", seed=0),
+        config=RuntimeConfig(duration_s=1.5, check_health=False),
+        mode="delta",
+    )
+    wc = rec.streams["robot"]["wrench_contact"]
+    q = np.arange(len(seen)) * 10  # a query every 10 ticks from the first
+    assert len(seen) == 75 and q[-1] < len(wc)
+    want = wc[force_window_rows(q, residual.geometry, len(wc))].astype(np.float32)
+    np.testing.assert_array_equal(np.stack(seen), want)
+    assert np.ptp(want[:, :, :3]) > 0.5  # the forces move: the window's alignment is tested

@@ -113,7 +113,11 @@ class PolicyStack(Policy):
         if r is not None:
             g = r.geometry
             self._emb = None
-            self._wrench_ring = np.zeros((g.force_window * g.wrench_stride, 6))
+            # The force window as training samples it (training.residual_data): force_window
+            # contact wrenches wrench_stride ticks apart, the newest at the latest tick that
+            # is a multiple of the stride, the episode's first reading repeated before it.
+            self._wrench_ring = np.empty((g.force_window, 6))
+            self._wrench_ring[:] = physics.robot.contact_wrench()
             self._pose_ring = np.zeros(((g.pose_history - 1) * g.pose_history_stride + 1, 4, 4))
             self._pose_ring[:] = physics.robot.tcp_pose()
             self._res_t = -np.inf
@@ -197,7 +201,7 @@ class PolicyStack(Policy):
         T_inv = geometry.invert(T_ref)
         idx = np.arange(g.pose_history) * g.pose_history_stride
         poses9 = geometry.matrix_to_pose9(T_inv @ self._pose_ring[idx])
-        wrench = self._wrench_ring[:: g.wrench_stride][-g.force_window :] if r.use_force else None
+        wrench = self._wrench_ring if r.use_force else None
         return self._emb, poses9, wrench
 
     def _take_residual(self, t_s: float, deltas: np.ndarray, wrenches: np.ndarray) -> None:

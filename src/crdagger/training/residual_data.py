@@ -99,6 +99,15 @@ class ResidualData:
         return out
 
 
+def force_window_rows(q: np.ndarray, g: ResidualGeometry, n: int) -> np.ndarray:
+    """``(len(q), force_window)``: the robot rows of the force input at query rows ``q`` of an
+    episode of ``n`` rows, oldest first: ``wrench_stride`` apart, ending at the newest row at
+    or before the query that is a multiple of the stride (the ticks the runtime stack samples
+    its ring on), the episode's first row repeated before it."""
+    last = q - q % g.wrench_stride
+    return np.clip(last[:, None] - g.wrench_stride * np.arange(g.force_window)[::-1][None], 0, n - 1)
+
+
 def _base_poses(store, i: int, t: np.ndarray, pose_ref: np.ndarray, reference: str) -> np.ndarray:
     if reference == "base_commands":
         from crdagger.data.decompose import base_reference
@@ -180,13 +189,7 @@ def build_residual_data(stores, base, cfg: ResidualDataConfig, task: str) -> Res
             rel = np.einsum("qij,qhjk->qhik", geometry.invert(T_ref), T_meas[hist_rows])
             poses.append(geometry.matrix_to_pose9(rel))
             if cfg.use_force:
-                last = q - q % g.wrench_stride
-                w_rows = np.clip(
-                    last[:, None] - g.wrench_stride * np.arange(g.force_window)[::-1][None],
-                    0,
-                    n - 1,
-                )
-                wrench.append(rob["wrench_contact"][w_rows])
+                wrench.append(rob["wrench_contact"][force_window_rows(q, g, n)])
             # Embeddings from the obs history at each query.
             j = np.searchsorted(obs["t"], rob["t"][q], side="right") - 1
             j = np.clip(j, 0, len(obs["t"]) - 1)
