@@ -257,6 +257,28 @@ def test_the_readme_results_block_is_the_generators_output():
             assert rec.text() in block
 
 
+def test_numbers_recorded_before_the_force_window_fix_are_marked_where_a_residual_ran():
+    """A compliant residual deployed before session 13 saw a force window it was not trained
+    on: its recorded rows say so; rows of bases, retrains and finetunes do not."""
+    from crdagger.reports.findings import FORCE_WINDOW_FIX, findings_rows
+
+    rows = {(r["finding"], r["task"]): r["recorded"] for r in findings_rows([]) if r["recorded"]}
+    assert rows[("1", "book-flip")]["before_window_fix"]  # compliant residual vs base
+    assert rows[("2", "cable-routing")]["before_window_fix"]  # force vs no force
+    assert rows[("correction-budget", "cable-routing")]["before_window_fix"]
+    assert not rows[("force-base", "belt-assembly")]["before_window_fix"]  # no residual
+    assert not rows[("5", "book-flip")]["before_window_fix"]  # finetune vs base
+    block = readme_block()
+    marked = [line for line in block.splitlines() if "| 2 " in line or "Finding 2" in line]
+    assert marked and all("†" in line for line in marked)
+    assert "† Measured before session 13" in block
+    # a number recorded from the fix on is not marked
+    from crdagger.reports.findings import Recorded, _recorded_cell
+
+    later = Recorded((1, 2), (1, 2), 1, f"docs/training.md, session {FORCE_WINDOW_FIX}")
+    assert not _recorded_cell(later, "+", force_residual=True)["before_window_fix"]
+
+
 def test_replace_readme_block_keeps_the_rest_and_refuses_a_file_without_markers():
     text = "intro\n<!-- findings:begin -->\nold table\n<!-- findings:end -->\noutro\n"
     new = replace_readme_block(text, "NEW")

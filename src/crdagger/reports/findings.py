@@ -138,6 +138,14 @@ class Recorded:
     reproduces: str | None = None
     """The verdict where the CI's side of 0 is not the rule (base-quality's: recorded)."""
 
+    @property
+    def session(self) -> int:
+        """The session that measured it (its source names it)."""
+        m = re.search(r"session (\d+)", self.source)
+        if m is None:
+            raise ValueError(f"a recorded source must name its session: {self.source!r}")
+        return int(m.group(1))
+
     def text(self) -> str:
         (k, n), (k0, n0) = self.arm, self.reference
         d = self.difference if self.difference is not None else k / n - k0 / n0
@@ -158,6 +166,9 @@ class Finding:
     """The task of the "not run" row when no study and no recorded number has one."""
     recorded: Mapping[str, Recorded] = field(default_factory=dict)
     """task -> the number an earlier session measured."""
+    force_residual: bool = True
+    """An arm it compares deploys a compliant residual (force input): recorded numbers from
+    before :data:`FORCE_WINDOW_FIX` ran it on a force window it was not trained on."""
 
     def __post_init__(self) -> None:
         if self.direction not in ("+", "-", "0"):
@@ -179,6 +190,17 @@ _S10_BOOK = (
     "docs/training.md, session 10 (README-size book bases on 40 / 50 demos), not regenerated"
 )
 _S12 = "docs/training.md, session 12 (the cable's 200-demo base, 100 deployment-case corrections), not regenerated"
+
+FORCE_WINDOW_FIX = 13
+"""The session whose stack first fed a deployed compliant residual the force window training
+cuts (docs/training.md, session 13). Before it the stack strided its strided ring again: the
+residual saw 1 s of wrenches 32 ms apart, starting from zeros, where it was trained on 256 ms
+8 ms apart. Recorded numbers of such arms from earlier sessions are marked, not dropped."""
+
+WINDOW_CAVEAT = (
+    "measured before session 13 fixed the deployed residual's force window (docs/training.md, "
+    "session 13): its compliant residual ran on a window it was not trained on; rerun to update"
+)
 
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
@@ -372,8 +394,21 @@ RECORDED: dict[str, dict[str, Recorded]] = {
 _UM, _MC = "update-method", "main-comparison"
 
 
+_NO_FORCE_RESIDUAL = ("force-base", "4", "5", "5-kl")
+"""Findings whose arms deploy no compliant residual (bases, retrains, finetunes)."""
+
+
 def _f(key, claim, paper, direction, sources, default_task="book-flip") -> Finding:
-    return Finding(key, claim, paper, direction, sources, default_task, RECORDED.get(key, {}))
+    return Finding(
+        key,
+        claim,
+        paper,
+        direction,
+        sources,
+        default_task,
+        RECORDED.get(key, {}),
+        force_residual=key not in _NO_FORCE_RESIDUAL,
+    )
 
 
 FINDINGS: tuple[Finding, ...] = (
@@ -618,7 +653,7 @@ def _finding_rows(f: Finding, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "reproduces": "not run",
         }
         rec = f.recorded.get(task) if obs == "lowdim" else None  # recorded: low-dim studies
-        row["recorded"] = _recorded_cell(rec, f.direction)
+        row["recorded"] = _recorded_cell(rec, f.direction, f.force_residual)
         found = _pick(sources, [r for r in runs if (r.task, r.obs) == (task, obs)])
         if found is not None:
             s, run, (arm, ref) = found
@@ -651,11 +686,19 @@ def _regenerate(study: str, task: str, run: StudyRun, against: str | None) -> st
     )
 
 
-def _recorded_cell(rec: Recorded | None, direction: str) -> dict[str, Any] | None:
+def _recorded_cell(
+    rec: Recorded | None, direction: str, force_residual: bool
+) -> dict[str, Any] | None:
     if rec is None:
         return None
     found = rec.reproduces or (verdict(direction, *rec.ci) if rec.ci else "no CI recorded")
-    return {"text": rec.text(), "source": rec.source, "reproduces": found, "note": rec.note}
+    return {
+        "text": rec.text(),
+        "source": rec.source,
+        "reproduces": found,
+        "note": rec.note,
+        "before_window_fix": force_residual and rec.session < FORCE_WINDOW_FIX,
+    }
 
 
 def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
@@ -677,7 +720,9 @@ def _level_rows(study: str, runs: Sequence[StudyRun]) -> list[dict[str, Any]]:
             "note": "",
             "command": _ablate_cmd(study, task, obs=obs),
             "reproduces": "not run",
-            "recorded": _recorded_cell(recorded.get(task) if obs == "lowdim" else None, "+"),
+            "recorded": _recorded_cell(
+                recorded.get(task) if obs == "lowdim" else None, "+", force_residual=True
+            ),
         }
         mine = [r for r in done if (r.task, r.obs) == (task, obs)]
         for run in reversed(mine):  # the latest that reads
@@ -870,8 +915,10 @@ def findings_markdown(report: Report, workspace: str = "") -> str:
         if r["recorded"]:
             rec = r["recorded"]
             note = f"; {rec['note']}" if rec["note"] else ""
+            stale = f"; {WINDOW_CAVEAT}" if rec["before_window_fix"] else ""
             out.append(
-                f"- recorded earlier: {rec['text']} ({rec['source']}{note}): {rec['reproduces']}"
+                f"- recorded earlier: {rec['text']} ({rec['source']}{note}): "
+                f"{rec['reproduces']}{stale}"
             )
         out.append("")
     return "\n".join(out)
@@ -911,7 +958,10 @@ def readme_block() -> str:
                 r["recorded"]["text"] if r["recorded"] else "not run yet" for r in rows
             ],
             "reproduces": [
-                r["recorded"]["reproduces"] if r["recorded"] else "not run" for r in rows
+                r["recorded"]["reproduces"] + (" †" if r["recorded"]["before_window_fix"] else "")
+                if r["recorded"]
+                else "not run"
+                for r in rows
             ],
             "source (docs/training.md)": [
                 _short(r["recorded"]["source"]) if r["recorded"] else "" for r in rows
@@ -924,10 +974,12 @@ def readme_block() -> str:
         for r in rows
         if r["recorded"] and r["recorded"]["note"]
     ]
+    stale = any(r["recorded"] and r["recorded"]["before_window_fix"] for r in rows)
     return "\n".join(
         [
             README_BEGIN,
             _md_table(df),
+            *(["", f"† {WINDOW_CAVEAT[0].upper()}{WINDOW_CAVEAT[1:]}."] if stale else []),
             *(["", "Notes: " + "; ".join(notes) + "."] if notes else []),
             README_END,
         ]

@@ -105,7 +105,9 @@ def force_window_rows(q: np.ndarray, g: ResidualGeometry, n: int) -> np.ndarray:
     or before the query that is a multiple of the stride (the ticks the runtime stack samples
     its ring on), the episode's first row repeated before it."""
     last = q - q % g.wrench_stride
-    return np.clip(last[:, None] - g.wrench_stride * np.arange(g.force_window)[::-1][None], 0, n - 1)
+    return np.clip(
+        last[:, None] - g.wrench_stride * np.arange(g.force_window)[::-1][None], 0, n - 1
+    )
 
 
 def _base_poses(store, i: int, t: np.ndarray, pose_ref: np.ndarray, reference: str) -> np.ndarray:
