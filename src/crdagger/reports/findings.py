@@ -202,6 +202,11 @@ WINDOW_CAVEAT = (
     "session 13): its compliant residual ran on a window it was not trained on; rerun to update"
 )
 
+_S13_CABLE = (
+    "docs/training.md, session 13 (a new 200-demo cable base, 50 deployment-case corrections, "
+    "the force window as trained), not regenerated"
+)
+
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
         "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
@@ -209,14 +214,15 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
         "cable-routing": Recorded(
-            (0, 60),
-            (6, 60),
+            (1, 60),
+            (5, 60),
             3,
-            _S9,
-            -0.10,
-            (-0.18, -0.03),
-            note="the controller held 59 of 60 episodes: the residual's force input, 10-20 std "
-            "beyond its training forces, closes an unstable loop with the cable",
+            _S13_CABLE,
+            -1 / 15,
+            (-0.15, 0.0),
+            note="held by the controller in 1 of 60 episodes (session 9, on the mismatched "
+            "force window: 59 of 60); it routes clip 1 in 22/60 and clip 2 in 11/60 (base 10 "
+            "and 9), clip 3 in 1 (base 5)",
         ),
     },
     "force-base": {
@@ -228,13 +234,14 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
         "belt-assembly": Recorded((0, 96), (0, 96), 3, _S7, 0.0, (0.0, 0.0)),
         "cable-routing": Recorded(
-            (0, 60),
+            (1, 60),
             (0, 60),
             3,
-            _S9,
-            0.0,
-            (0.0, 0.0),
-            note="the residual without force pushes the cable down all episode and sticks at clip 2",
+            _S13_CABLE,
+            1 / 60,
+            (0.0, 0.05),
+            note="force helps at clip 2 (11/60 vs 3/60), not at the end; the residual without "
+            "force pushes the cable down and sticks at clip 2 (session 9)",
         ),
     },
     "3": {
