@@ -257,6 +257,11 @@ def run_pipeline(
             wrote_store(run, p)
             return p, {"success": s.rates()[task.stages[-1]][0] / cfg.demos}
 
+        def fit_config(method, **sizes):  # the method's one recipe at the pipeline's sizes
+            return default_fit(
+                task.name, method, seed=cfg.seed, num_threads=cfg.fit_threads, **sizes
+            )
+
         def base(run):
             d = Path(out["demos"]["path"])
             o = workspace.new_model_dir(task.name, "base")
@@ -267,14 +272,7 @@ def run_pipeline(
                     task=task.name,
                     data=(d,),
                     out_dir=o,
-                    fit=default_fit(
-                        task.name,
-                        "base",
-                        epochs=cfg.base_epochs,
-                        lr=cfg.base_lr,
-                        seed=cfg.seed,
-                        num_threads=cfg.fit_threads,
-                    ),
+                    fit=fit_config("base", epochs=cfg.base_epochs, lr=cfg.base_lr),
                 ),
                 [FitMetrics(run)],
             )
@@ -335,13 +333,7 @@ def run_pipeline(
                     data=(d,),
                     out_dir=o,
                     base=b,
-                    fit=default_fit(
-                        task.name,
-                        "compliant-residual",
-                        epochs=cfg.residual_epochs,
-                        seed=cfg.seed,
-                        num_threads=cfg.fit_threads,
-                    ),
+                    fit=fit_config("compliant-residual", epochs=cfg.residual_epochs),
                 ),
                 [FitMetrics(run)],
             )
