@@ -207,10 +207,15 @@ _S13_CABLE = (
     "the force window as trained), not regenerated"
 )
 
+_S13_BOOK = (
+    "docs/training.md, session 13 (a new 150-demo book base, 50 deployment-case corrections, "
+    "the force window as trained), not regenerated"
+)
+
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
         "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
-        "book-flip": Recorded((55, 60), (41, 60), 3, _S3, 0.23, (0.13, 0.35)),
+        "book-flip": Recorded((59, 60), (42, 60), 3, _S13_BOOK, 0.28, (0.17, 0.40)),
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
         "cable-routing": Recorded(
@@ -230,7 +235,15 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     },
     "2": {
         "gear-insert-nomesh": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
-        "book-flip": Recorded((55, 60), (56, 60), 3, _S3, -0.02, (-0.10, 0.05)),
+        "book-flip": Recorded(
+            (59, 60),
+            (57, 60),
+            3,
+            _S13_BOOK,
+            1 / 30,
+            (-1 / 30, 0.10),
+            note="both near the ceiling (base 70%): 3 wins / 1 loss",
+        ),
         "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
         "belt-assembly": Recorded((0, 96), (0, 96), 3, _S7, 0.0, (0.0, 0.0)),
         "cable-routing": Recorded(
