@@ -376,8 +376,8 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             -0.083,
             (-0.167, -0.017),
             note="100 episodes vs base; every budget from 10 to 100 episodes 0/60 (-8 [-17, -2]): "
-            "the controller held 280 of their 300 episodes, session 9's force loop at every budget "
-            "(12-24 mm/N to a 1 N step against training forces that spread 0.06 N)",
+            "the controller held 280 of their 300 episodes: the old force window's step from "
+            "zeros (session 13) into networks that answer a 1 N step with 12-24 mm",
         ),
     },
     "base-quality": {
