@@ -376,8 +376,9 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             -0.083,
             (-0.167, -0.017),
             note="100 episodes vs base; every budget from 10 to 100 episodes 0/60 (-8 [-17, -2]): "
-            "the controller held 280 of their 300 episodes: the old force window's step from "
-            "zeros (session 13) into networks that answer a 1 N step with 12-24 mm",
+            "the controller held 280 of their 300 episodes (on the old force window; session "
+            "13's partial rerun on the fixed one still holds the 30- and 50-episode residuals in "
+            "20 of 20 each)",
         ),
     },
     "base-quality": {
