@@ -49,7 +49,7 @@ import numpy as np
 from crdagger import workspace
 from crdagger.training.fit import FitCallback, FitConfig
 from crdagger.training.request import ResidualOptions, TrainRequest, TrainResult
-from crdagger.training.residual import run_residual_method
+from crdagger.training.residual import RESIDUAL_FIT, run_residual_method
 
 __all__ = [
     "METHODS",
@@ -131,7 +131,6 @@ def default_fit(task: str, method: str, **overrides: Any) -> FitConfig:
     from crdagger.sim.tasks import TASKS
     from crdagger.sim.tasks.base import TrainingDefaults
     from crdagger.training.request import RESIDUAL_METHODS
-    from crdagger.training.residual import RESIDUAL_FIT
 
     d = TASKS[task].training if task in TASKS else TrainingDefaults()
     if method in ("base", "retrain"):

@@ -74,7 +74,7 @@ def _fit(cfg: AblationConfig, method: str, seed: int):
         epochs = cfg.finetune_epochs
     return default_fit(
         cfg.task,
-        "retrain" if method in FROM_SCRATCH else method,
+        method,
         epochs=epochs,
         seed=seed,
         batch_size=cfg.batch_size,
