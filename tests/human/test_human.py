@@ -6,7 +6,7 @@ from typer.testing import CliRunner
 from crdagger.cli.main import app
 from crdagger.human.corrector import HumanConfig, Intent, SimulatedHuman
 from crdagger.human.cues import cue_for
-from crdagger.runtime.collect import CollectConfig, collect
+from crdagger.runtime.collect import CollectConfig, collect, is_whole_episode
 from crdagger.runtime.episode import run_episode
 from crdagger.sim.tasks import get_task
 
@@ -139,6 +139,25 @@ def test_whole_episode_mode_holds_the_button_throughout(gear):
     rec = got[0]
     assert rec.meta["mode"] == "whole-episode" and rec.meta["whole_episode_correction"]
     assert list(rec.streams["buttons"]["state"]) == [1] and rec.streams["buttons"]["t"][0] == 0.0
+
+
+def test_whole_episode_corrections_are_spread_so_every_prefix_holds_its_share(gear):
+    # closed form: of n episodes with k whole-episode ones, every prefix of m holds floor(m k / n)
+    for n, k in ((50, 15), (100, 30), (7, 3), (5, 0), (4, 4)):
+        marked = [i for i in range(n) if is_whole_episode(i, k, n)]
+        assert len(marked) == k
+        for m in range(n + 1):
+            assert sum(i < m for i in marked) == m * k // n
+    assert [i for i in range(50) if is_whole_episode(i, 15, 50)][:4] == [3, 6, 9, 13]
+    # and collection marks those episodes (a correction-budget prefix of 10 of 50 gets 3)
+    got = []
+    collect(
+        gear,
+        CollectConfig(mode="delta", policy="degraded-expert", episodes=3, seed=2, whole_episode=1),
+        on_episode=lambda i, r: got.append(r),
+    )
+    assert [bool(r.meta["whole_episode_correction"]) for r in got] == [False, False, True]
+    assert [r.meta["mode"] for r in got] == ["delta", "delta", "whole-episode"]
 
 
 def test_takeover_zeroes_stiffness_while_held(gear):

@@ -18,11 +18,11 @@ def test_correction_budget_trains_every_budget_on_a_prefix_of_one_store():
     jobs = plan_jobs(cfg, ctx(corrections=None))
     check_graph(jobs)
     j = by_name(jobs)
-    # one store of the largest budget, collected once, without whole-episode corrections (they
-    # come first in a collected batch, so a prefix would be all whole-episode), labelled once
+    # one store of the largest budget, collected once with the gear's whole-episode share
+    # (collection spreads them, so every prefix has its share), labelled once
     assert [x.name for x in jobs if x.kind == "collect"] == ["collect-shared"]
     assert j["collect-shared"].params["episodes"] == 20
-    assert j["collect-shared"].params["whole_episode"] == 0
+    assert j["collect-shared"].params["whole_episode"] == 6
     [lab] = [x.name for x in jobs if x.kind == "labels"]
     assert study_variants("correction-budget", levels=[5, 10, 20]) == (
         "5-episodes",

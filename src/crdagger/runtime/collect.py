@@ -11,8 +11,10 @@ Modes (``CollectConfig.mode``; paper §5.3 "Correction data collection methods")
 - ``offline``: observe-then-collect — roll the policy out alone, note the cases where it
   failed, then record fresh expert demos from those initial conditions (same case, a new seed
   for the expert's variation and the noise);
-- ``whole_episode`` (K, with delta): the first K episodes hold the button from start to end
-  (the paper's second decomposition strategy: 15 of 50).
+- ``whole_episode`` (K, with delta): K of the episodes hold the button from start to end
+  (the paper's second decomposition strategy: 15 of 50), spread evenly
+  (:func:`is_whole_episode`) so that the first k episodes of a store hold their share
+  (k·K/N rounded down): a correction-budget prefix trains on the same recipe as the whole.
 
 Each finished episode goes to ``on_episode`` (e.g. the store writer), so nothing accumulates.
 """
@@ -47,7 +49,8 @@ class CollectConfig:
         for expert demos, ``deploy`` for every other mode.
     seed: seeds case sampling, policy/expert variation, observation noise and the human.
     case_seed: with ``cases="test"``, draw a fresh list from the test distribution.
-    whole_episode: with ``delta``, this many episodes are corrected throughout.
+    whole_episode: with ``delta``, this many episodes are corrected throughout, spread evenly
+        over the run (:func:`is_whole_episode`).
     max_rollouts: ``offline``: at most this many observation rollouts to find failures.
     first_episode: episodes already in the store being appended to. Case and episode-seed
         draws for an append come from ``(seed, first_episode)``, so appending with the same
@@ -141,6 +144,14 @@ def plan_cases(task: Task, cfg: CollectConfig, n: int | None = None) -> list[tup
     return [(c, int(rng.integers(2**31))) for c in cases]
 
 
+def is_whole_episode(i: int, k: int, n: int) -> bool:
+    """Whether episode ``i`` of ``n`` is one of the ``k`` whole-episode corrections: the k are
+    spread evenly (episode i is one where floor(i·k/n) steps up), so every prefix of m episodes
+    holds floor(m·k/n) of them. Putting them first, as collection did until session 14, made a
+    short prefix all whole-episode and a correction-budget store carry none."""
+    return (i + 1) * k // n > i * k // n
+
+
 def make_human(task: Task, mode: str, seed: int):
     from crdagger.human.corrector import SimulatedHuman
     from crdagger.human.cues import cue_for
@@ -172,7 +183,8 @@ def collect(
             human = None
             mode = cfg.mode
             if cfg.mode in ("delta", "takeover"):
-                hmode = "whole-episode" if i < cfg.whole_episode else cfg.mode
+                whole = is_whole_episode(i, cfg.whole_episode, cfg.episodes)
+                hmode = "whole-episode" if whole else cfg.mode
                 human = make_human(task, hmode, seed + 2)
                 mode = "whole-episode" if hmode == "whole-episode" else cfg.mode
             rollouts.append(Rollout(case, factory(case, seed), seed, human, mode))

@@ -525,8 +525,11 @@ def plan_correction_budget(cfg: AblationConfig, ctx: StudyContext, seeds: list[i
     base arm and per budget k a compliant residual trained on the store's *first k* episodes
     (``max_episodes``), so the points are nested subsets and paired.
 
-    Collection puts its whole-episode corrections first, so a prefix would be all
-    whole-episode: a collected batch has none unless the spec sets ``whole_episode``."""
+    A collected store has the task's whole-episode share (:func:`_whole`: 30% where the task
+    decomposes whole-episode), spread evenly over it, so every prefix has its share too
+    (:func:`crdagger.runtime.collect.is_whole_episode`). Until session 14 collection put them
+    first and this study collected none: its residuals on whole-episode tasks trained only on
+    button-held segments, with nothing to teach them when not to act (the paper's warning)."""
     budgets = cfg.levels()
     st = _strategy(cfg, ctx.task)
     jobs: list[Job] = []
@@ -535,7 +538,7 @@ def plan_correction_budget(cfg: AblationConfig, ctx: StudyContext, seeds: list[i
         n = max(budgets)
         jobs.append(
             _collect_job(
-                "collect-shared", cfg.seed, "delta", n, min(cfg.whole_episode or 0, n), cfg.seed + 1
+                "collect-shared", cfg.seed, "delta", n, _whole(cfg, ctx.task, n), cfg.seed + 1
             )
         )
         source, deps = "@collect-shared.store", ("collect-shared",)
