@@ -264,7 +264,8 @@ def test_numbers_recorded_before_the_force_window_fix_are_marked_where_a_residua
 
     rows = {(r["finding"], r["task"]): r["recorded"] for r in findings_rows([]) if r["recorded"]}
     assert rows[("1", "gear-insert")]["before_window_fix"]  # compliant residual vs base
-    assert rows[("2", "gear-insert-nomesh")]["before_window_fix"]  # force vs no force
+    assert rows[("2", "gear-insert")]["before_window_fix"]  # force vs no force
+    assert not rows[("2", "gear-insert-nomesh")]["before_window_fix"]  # rerun in session 14
     assert not rows[("2", "cable-routing")]["before_window_fix"]  # rerun in session 13
     assert not rows[("1", "book-flip")]["before_window_fix"]
     assert rows[("correction-budget", "cable-routing")]["before_window_fix"]

@@ -212,9 +212,23 @@ _S13_BOOK = (
     "the force window as trained), not regenerated"
 )
 
+_S14_GEAR = (
+    "docs/training.md, session 14 (a new 150-demo unmeshed-gear base, 50 deployment-case "
+    "corrections, the force window as trained), not regenerated"
+)
+
 RECORDED: dict[str, dict[str, Recorded]] = {
     "1": {
-        "gear-insert-nomesh": Recorded((27, 60), (11, 60), 3, _S3, 0.27, (0.10, 0.42)),
+        "gear-insert-nomesh": Recorded(
+            (14, 60),
+            (11, 60),
+            3,
+            _S14_GEAR,
+            0.05,
+            (-1 / 12, 0.18),
+            note="the residual without force, same base and corrections: 20/60, +15 [+0, +30]; "
+            "session 3 on the old window and another base: 27/60 each, +27",
+        ),
         "book-flip": Recorded((59, 60), (42, 60), 3, _S13_BOOK, 0.28, (0.17, 0.40)),
         "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
@@ -234,7 +248,16 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         "belt-assembly": Recorded((20, 96), (5, 96), 3, _S7, 0.16, (0.06, 0.25)),
     },
     "2": {
-        "gear-insert-nomesh": Recorded((27, 60), (27, 60), 3, _S3, 0.0, (-0.13, 0.13)),
+        "gear-insert-nomesh": Recorded(
+            (14, 60),
+            (20, 60),
+            3,
+            _S14_GEAR,
+            -0.10,
+            (-0.22, 1 / 60),
+            note="3 wins / 9 losses, McNemar p 0.15; the compliant residual loses at the first "
+            "stage (aligned over the axis 17/60 vs 22/60)",
+        ),
         "book-flip": Recorded(
             (59, 60),
             (57, 60),
