@@ -24,6 +24,7 @@ def test_correction_budget_trains_every_budget_on_a_prefix_of_one_store():
     assert j["collect-shared"].params["episodes"] == 20
     assert j["collect-shared"].params["whole_episode"] == 6
     [lab] = [x.name for x in jobs if x.kind == "labels"]
+    assert j[lab].params["prefixes"] == [5, 10, 20]  # checked to hold the store's share
     assert study_variants("correction-budget", levels=[5, 10, 20]) == (
         "5-episodes",
         "10-episodes",
@@ -185,3 +186,18 @@ def test_base_quality_needs_no_base_in_the_workspace(tmp_path, monkeypatch):
     check_graph(list(jobs.values()))
     with pytest.raises(workspace.MissingStepError, match="crdagger train --method base"):
         resolve_context(replace(cfg, study="correction-budget", base_demos=None), tmp_path / "s")
+
+
+def test_a_budget_prefix_must_hold_the_stores_whole_episode_share():
+    from crdagger.runtime.collect import is_whole_episode
+    from crdagger.studies.ablate.jobs import check_prefix_shares
+
+    spread = [is_whole_episode(i, 30, 100) for i in range(100)]  # as collection marks them
+    check_prefix_shares(spread, [10, 20, 30, 50, 100, 200], "s.zarr")  # 200: its arm fails
+    first = [i < 30 for i in range(100)]  # a store collected before session 14
+    with pytest.raises(
+        ValueError, match=r"first 10 episodes of store s.zarr hold 10 whole-episode"
+    ):
+        check_prefix_shares(first, [10, 100], "s.zarr")
+    with pytest.raises(ValueError, match="no whole-episode corrections"):
+        check_prefix_shares([False] * 100, [10], "s.zarr")

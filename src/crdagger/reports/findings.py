@@ -189,7 +189,6 @@ _S10_BS = "docs/training.md, session 10 (README-size book base, 3 seeds), not re
 _S10_BOOK = (
     "docs/training.md, session 10 (README-size book bases on 40 / 50 demos), not regenerated"
 )
-_S12 = "docs/training.md, session 12 (the cable's 200-demo base, 100 deployment-case corrections), not regenerated"
 
 FORCE_WINDOW_FIX = 13
 """The session whose stack first fed a deployed compliant residual the force window training
@@ -215,6 +214,11 @@ _S13_BOOK = (
 _S14_GEAR = (
     "docs/training.md, session 14 (a new 150-demo unmeshed-gear base, 50 deployment-case "
     "corrections, the force window as trained), not regenerated"
+)
+
+_S14_CABLE = (
+    "docs/training.md, session 14 (session 13's 200-demo cable base, a store of 50 "
+    "deployment-case corrections with its whole-episode ones spread), not regenerated"
 )
 
 RECORDED: dict[str, dict[str, Recorded]] = {
@@ -392,16 +396,18 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             "(10: +35 [+23, +47])",
         ),
         "cable-routing": Recorded(
-            (0, 60),
-            (5, 60),
-            3,
-            _S12,
-            -0.083,
-            (-0.167, -0.017),
-            note="100 episodes vs base; every budget from 10 to 100 episodes 0/60 (-8 [-17, -2]): "
-            "the controller held 280 of their 300 episodes (on the old force window; session "
-            "13's partial rerun on the fixed one still holds the 30- and 50-episode residuals in "
-            "20 of 20 each)",
+            (1, 40),
+            (4, 40),
+            2,
+            _S14_CABLE,
+            -0.075,
+            (-0.175, 0.0),
+            note="50 episodes vs base, 2 seeds, 30% whole-episode in every prefix; 10 / 20 / 30 "
+            "episodes: -3 [-15, +10] / -10 [-20, -3] / -10 [-20, -3]. From 20 episodes the "
+            "controller holds 87 of 120 episodes: the force input's gain (15-18 mm/N in z, "
+            "training forces spread 0.1 N) closes a loop: the residual's own 50 Hz swings read "
+            "as +-1 N at the wrist and flip its next output. At 10 episodes (5-8 mm/N) none is "
+            "held",
         ),
     },
     "base-quality": {

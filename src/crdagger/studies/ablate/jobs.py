@@ -126,6 +126,14 @@ def _job_labels(job, p, cfg, ctx, run, tracker) -> dict:
 
     src = EpisodeStore.open(p["source"])
     step.read_stores(run, [src.path])
+    if p.get("prefixes") and p["strategy"] == "whole-episode":
+        modes = set(p["modes"])
+        marked = [
+            m.whole_episode_correction
+            for m in (src.meta(i) for i in src.episode_ids)
+            if m.correction_mode in modes
+        ]
+        check_prefix_shares(marked, p["prefixes"], src.path)
     # As ensure_labels: data collected with a residual running is labelled against the base.
     with_residual = any("residual" in src.streams(i) for i in src.episode_ids[:5])
     reference = "base_commands" if with_residual else "pose_ref"
@@ -202,6 +210,35 @@ def _evaluate(job, p, cfg, ctx, run, spec) -> dict:
         "eval_policy_s": res.policy_s,
         "failure_modes": res.failure_mix(),
     }
+
+
+def check_prefix_shares(marked: list[bool], prefixes: list[int], store: Path | str) -> None:
+    """Under the whole-episode decomposition, a residual on the first k episodes of a store
+    (correction-budget) trains on the store's recipe only if those k hold its share of
+    whole-episode corrections: with none it learns from button-held segments alone (nothing
+    teaches it when not to act), with all it never sees a delta correction. ``marked``: per
+    episode in store order, whether it is a whole-episode correction. Each prefix must hold
+    the store's share within one episode (collection spreads them so; before session 14 it put
+    them first)."""
+    n, w = len(marked), sum(marked)
+    if w == 0:
+        raise ValueError(
+            f"store {store} has no whole-episode corrections, so under the whole-episode "
+            "decomposition every budget trains on button-held segments only: let the study "
+            "collect its store (name none), or collect one with `crdagger collect --mode delta "
+            f"--episodes {n} --whole-episode {round(0.3 * n)}`"
+        )
+    for k in sorted(k for k in prefixes if k <= n):  # a larger budget fails its own arm
+        got, share = sum(marked[:k]), k * w / n
+        if abs(got - share) > 1:
+            raise ValueError(
+                f"the first {k} episodes of store {store} hold {got} whole-episode "
+                f"corrections where the store's share ({w} of {n}) gives {share:.1f}: that "
+                "budget would train on another recipe than the whole store (a store collected "
+                "before session 14 puts them first). Let the study collect its store (name "
+                f"none), or collect one with `crdagger collect --mode delta --episodes {n} "
+                f"--whole-episode {w}`, which spreads them"
+            )
 
 
 def _check_enough(data: list[str], k: int | None) -> None:

@@ -185,22 +185,21 @@ def _labels_job(
     modes=None,
     require_whole: bool = False,
     law: str | None = None,
+    prefixes: list[int] | None = None,
 ) -> Job:
-    return Job(
-        name,
-        "labels",
-        "",
-        seed,
-        {
-            "source": source,
-            "strategy": strategy,
-            "lookahead_ms": lookahead,
-            "modes": modes or ["delta", "whole-episode"],
-            "require_whole_episode": require_whole,
-            "law": law,
-        },
-        tuple(deps),
-    )
+    """``prefixes``: the first-k subsets arms will train on (checked to hold the store's
+    whole-episode share: :func:`crdagger.studies.ablate.jobs.check_prefix_shares`)."""
+    params = {
+        "source": source,
+        "strategy": strategy,
+        "lookahead_ms": lookahead,
+        "modes": modes or ["delta", "whole-episode"],
+        "require_whole_episode": require_whole,
+        "law": law,
+    }
+    if prefixes:
+        params["prefixes"] = sorted(prefixes)
+    return Job(name, "labels", "", seed, params, tuple(deps))
 
 
 def _train_arm(
@@ -543,7 +542,7 @@ def plan_correction_budget(cfg: AblationConfig, ctx: StudyContext, seeds: list[i
         )
         source, deps = "@collect-shared.store", ("collect-shared",)
     lab = f"labels-{st}"
-    jobs.append(_labels_job(lab, source, st, _lookahead(cfg), cfg.seed, deps))
+    jobs.append(_labels_job(lab, source, st, _lookahead(cfg), cfg.seed, deps, prefixes=budgets))
     for s in seeds:
         jobs.append(_base_arm(s, ctx))
         for k in budgets:
