@@ -405,9 +405,9 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             note="50 episodes vs base, 2 seeds, 30% whole-episode in every prefix; 10 / 20 / 30 "
             "episodes: -3 [-15, +10] / -10 [-20, -3] / -10 [-20, -3]. From 20 episodes the "
             "controller holds 87 of 120 episodes: the force input's gain (15-18 mm/N in z, "
-            "training forces spread 0.1 N) closes a loop: the residual's own 50 Hz swings read "
-            "as +-1 N at the wrist and flip its next output. At 10 episodes (5-8 mm/N) none is "
-            "held",
+            "training forces spread 0.1 N) closes a loop: the wrist reads the inertia of the "
+            "residual's own 50 Hz swings as +-1 N, which flips its next output. At 10 episodes "
+            "(5-8 mm/N) none is held",
         ),
     },
     "base-quality": {
