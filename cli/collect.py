@@ -64,7 +64,8 @@ def collect(
         int,
         typer.Option(
             "--whole-episode",
-            help="With delta: this many episodes, spread evenly, are corrected throughout (button held).",
+            help="With delta: this many episodes, spread evenly over the run, are corrected "
+            "throughout (button held).",
         ),
     ] = 0,
     out: Annotated[
