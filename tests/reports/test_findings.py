@@ -263,8 +263,9 @@ def test_numbers_recorded_before_the_force_window_fix_are_marked_where_a_residua
     from crdagger.reports.findings import FORCE_WINDOW_FIX, findings_rows
 
     rows = {(r["finding"], r["task"]): r["recorded"] for r in findings_rows([]) if r["recorded"]}
-    assert rows[("1", "gear-insert")]["before_window_fix"]  # compliant residual vs base
-    assert rows[("2", "gear-insert")]["before_window_fix"]  # force vs no force
+    assert rows[("1", "belt-assembly")]["before_window_fix"]  # compliant residual vs base
+    assert rows[("2", "belt-assembly")]["before_window_fix"]  # force vs no force
+    assert not rows[("2", "gear-insert")]["before_window_fix"]  # rerun in session 14
     assert not rows[("2", "gear-insert-nomesh")]["before_window_fix"]  # rerun in session 14
     assert not rows[("2", "cable-routing")]["before_window_fix"]  # rerun in session 13
     assert not rows[("1", "book-flip")]["before_window_fix"]
@@ -274,7 +275,7 @@ def test_numbers_recorded_before_the_force_window_fix_are_marked_where_a_residua
     assert not rows[("5", "book-flip")]["before_window_fix"]  # finetune vs base
     block = readme_block()
     marked = [
-        line for line in block.splitlines() if "Finding 2" in line and "| gear-insert |" in line
+        line for line in block.splitlines() if "Finding 2" in line and "| belt-assembly |" in line
     ]
     assert marked and all("†" in line for line in marked)
     assert "† Measured before session 13" in block

@@ -216,6 +216,11 @@ _S14_GEAR = (
     "corrections, the force window as trained), not regenerated"
 )
 
+_S14_MESH = (
+    "docs/training.md, session 14 (a new 150-demo meshing-gear base, 50 deployment-case "
+    "corrections, the force window as trained), not regenerated"
+)
+
 _S14_CABLE = (
     "docs/training.md, session 14 (session 13's 200-demo cable base, a store of 50 "
     "deployment-case corrections with its whole-episode ones spread), not regenerated"
@@ -234,7 +239,16 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             "session 3 on the old window and another base: 27/60 each, +27",
         ),
         "book-flip": Recorded((59, 60), (42, 60), 3, _S13_BOOK, 0.28, (0.17, 0.40)),
-        "gear-insert": Recorded((16, 60), (11, 60), 3, _S6, 0.08, (-0.05, 0.22)),
+        "gear-insert": Recorded(
+            (12, 60),
+            (9, 60),
+            3,
+            _S14_MESH,
+            0.05,
+            (-1 / 30, 0.13),
+            note="5 wins / 2 losses; the residual without force +8 [-2, +20]; session 6 on the "
+            "old window and another base: +8 [-5, +22]",
+        ),
         "belt-assembly": Recorded((0, 96), (5, 96), 3, _S7, -0.05, (-0.10, -0.01)),
         "cable-routing": Recorded(
             (1, 60),
@@ -271,7 +285,16 @@ RECORDED: dict[str, dict[str, Recorded]] = {
             (-1 / 30, 0.10),
             note="both near the ceiling (base 70%): 3 wins / 1 loss",
         ),
-        "gear-insert": Recorded((16, 60), (18, 60), 3, _S6, -0.03, (-0.13, 0.05)),
+        "gear-insert": Recorded(
+            (12, 60),
+            (14, 60),
+            3,
+            _S14_MESH,
+            -1 / 30,
+            (-0.15, 1 / 12),
+            note="6 wins / 8 losses, McNemar p 0.79; both residuals keep what the base loses at "
+            "the teeth (base aligned 17 / seated 9 of 60; compliant 13 / 12, no force 19 / 14)",
+        ),
         "belt-assembly": Recorded((0, 96), (0, 96), 3, _S7, 0.0, (0.0, 0.0)),
         "cable-routing": Recorded(
             (1, 60),
