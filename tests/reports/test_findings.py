@@ -269,8 +269,9 @@ def test_numbers_recorded_before_the_force_window_fix_are_marked_where_a_residua
     assert not rows[("2", "gear-insert-nomesh")]["before_window_fix"]  # rerun in session 14
     assert not rows[("2", "cable-routing")]["before_window_fix"]  # rerun in session 13
     assert not rows[("1", "book-flip")]["before_window_fix"]
-    assert rows[("correction-budget", "gear-insert")]["before_window_fix"]
+    assert rows[("base-quality", "gear-insert")]["before_window_fix"]
     assert not rows[("correction-budget", "cable-routing")]["before_window_fix"]  # session 14
+    assert not rows[("correction-budget", "gear-insert")]["before_window_fix"]
     assert not rows[("force-base", "belt-assembly")]["before_window_fix"]  # no residual
     assert not rows[("5", "book-flip")]["before_window_fix"]  # finetune vs base
     block = readme_block()

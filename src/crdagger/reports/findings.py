@@ -399,14 +399,16 @@ RECORDED: dict[str, dict[str, Recorded]] = {
     "heads": {"book-flip": Recorded((18, 20), (11, 20), 1, _S3_TRAIN)},
     "correction-budget": {
         "gear-insert": Recorded(
-            (20, 60),
-            (11, 60),
+            (16, 60),
+            (9, 60),
             3,
-            _S6,
-            0.15,
-            (-0.02, 0.32),
-            note="100 episodes vs base; 80% of the largest gain at 50 episodes; 10 and 20 "
-            "episodes fall below the base (20: -15 [-25, -5])",
+            _S14_MESH,
+            0.117,
+            (-1 / 60, 0.25),
+            note="100 episodes vs base; 10 / 20 / 30 / 50 episodes: -2 [-13, +8] / +10 [+0, +20] "
+            "/ +10 [-2, +22] / +7 [-5, +18]; 80% of the largest gain at 20 episodes, 30% "
+            "whole-episode in every prefix. Session 6 (the old window, no whole-episode "
+            "corrections, another base) had 10 and 20 episodes below the base (20: -15 [-25, -5])",
         ),
         "book-flip": Recorded(
             (55, 60),
