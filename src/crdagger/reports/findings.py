@@ -308,7 +308,18 @@ RECORDED: dict[str, dict[str, Recorded]] = {
         ),
     },
     "3": {
-        "gear-insert-nomesh": Recorded((21, 40), (10, 40), 2, _S3, 0.28, (0.05, 0.50)),
+        "gear-insert-nomesh": Recorded(
+            (11, 40),
+            (0, 40),
+            2,
+            _S14_GEAR,
+            0.275,
+            (0.15, 0.425),
+            note="11 wins / 0 losses, McNemar p 0.001; the take-over residual is held by the jump "
+            "guard in 40 of 40 episodes, 0.2-1.4 s in, by an output flipping sign on alternate "
+            "queries (its force gain 3-5 mm/N, delta's 0.4-0.6); delta vs base +12 [-5, +30]; "
+            "session 3 on the old window: 52% vs 25%",
+        ),
         "book-flip": Recorded((38, 40), (33, 40), 2, _S3, 0.12, (-0.02, 0.28)),
         "belt-assembly": Recorded(
             (1, 64),
