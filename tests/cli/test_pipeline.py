@@ -19,7 +19,11 @@ def test_pipeline_end_to_end_with_tracking_and_resume(tmp_path, monkeypatch):
         task="gear-insert",
         demos=3,
         base_epochs=1,
-        corrections=2,
+        # two whole-episode corrections among four: a one-epoch base can make one hit hard
+        # enough to be stored flagged (F/T spikes) and skipped, and the delta ones leave
+        # correction-free samples for the latency estimate
+        corrections=4,
+        whole_episode=2,
         residual_epochs=1,
         eval_episodes=2,
         workers=1,
