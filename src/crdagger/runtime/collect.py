@@ -144,6 +144,11 @@ def plan_cases(task: Task, cfg: CollectConfig, n: int | None = None) -> list[tup
     return [(c, int(rng.integers(2**31))) for c in cases]
 
 
+WHOLE_EPISODE_SHARE = 0.3
+"""The paper's share of whole-episode corrections in a delta batch (15 of 50, appendix), where a
+task decomposes with the whole-episode strategy."""
+
+
 def is_whole_episode(i: int, k: int, n: int) -> bool:
     """Whether episode ``i`` of ``n`` is one of the ``k`` whole-episode corrections: the k are
     spread evenly (episode i is one where floor(i·k/n) steps up), so every prefix of m episodes

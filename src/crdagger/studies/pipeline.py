@@ -86,10 +86,11 @@ class PipelineConfig:
         if not self.base_lr > 0:
             raise ValueError(f"base_lr must be > 0, got {self.base_lr}")
         if self.whole_episode is None:
+            from crdagger.runtime.collect import WHOLE_EPISODE_SHARE
             from crdagger.training.residual import DEFAULT_STRATEGY
 
             zero = DEFAULT_STRATEGY.get(self.task, "whole-episode") == "zero-label"
-            self.whole_episode = 0 if zero else round(0.3 * self.corrections)
+            self.whole_episode = 0 if zero else round(WHOLE_EPISODE_SHARE * self.corrections)
         if not 0 <= self.whole_episode <= self.corrections:
             raise ValueError("whole_episode must be in [0, corrections]")
 

@@ -220,13 +220,15 @@ def check_prefix_shares(marked: list[bool], prefixes: list[int], store: Path | s
     episode in store order, whether it is a whole-episode correction. Each prefix must hold
     the store's share within one episode (collection spreads them so; before session 14 it put
     them first)."""
+    from crdagger.runtime.collect import WHOLE_EPISODE_SHARE
+
     n, w = len(marked), sum(marked)
     if w == 0:
         raise ValueError(
             f"store {store} has no whole-episode corrections, so under the whole-episode "
             "decomposition every budget trains on button-held segments only: let the study "
             "collect its store (name none), or collect one with `crdagger collect --mode delta "
-            f"--episodes {n} --whole-episode {round(0.3 * n)}`"
+            f"--episodes {n} --whole-episode {round(WHOLE_EPISODE_SHARE * n)}`"
         )
     for k in sorted(k for k in prefixes if k <= n):  # a larger budget fails its own arm
         got, share = sum(marked[:k]), k * w / n

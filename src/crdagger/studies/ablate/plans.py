@@ -120,7 +120,9 @@ def _whole(cfg: AblationConfig, task: str, n: int) -> int:
     task decomposes with the whole-episode strategy)."""
     if cfg.whole_episode is not None:
         return min(cfg.whole_episode, n)
-    return 0 if _strategy(cfg, task) == "zero-label" else round(0.3 * n)
+    from crdagger.runtime.collect import WHOLE_EPISODE_SHARE
+
+    return 0 if _strategy(cfg, task) == "zero-label" else round(WHOLE_EPISODE_SHARE * n)
 
 
 def _lookahead(cfg: AblationConfig) -> float | str:
@@ -312,8 +314,10 @@ def plan_sampling(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> l
 def plan_decomposition(cfg: AblationConfig, ctx: StudyContext, seeds: list[int]) -> list[Job]:
     """zero-label / whole-episode: the same store labelled both ways; a collected batch gets
     30% whole-episode corrections whatever the task's own strategy (the arm needs them)."""
+    from crdagger.runtime.collect import WHOLE_EPISODE_SHARE
+
     n = _episodes(cfg)
-    whole = cfg.whole_episode if cfg.whole_episode is not None else round(0.3 * n)
+    whole = cfg.whole_episode if cfg.whole_episode is not None else round(WHOLE_EPISODE_SHARE * n)
     return _shared_store_plan(
         cfg,
         ctx,
